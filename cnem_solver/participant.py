@@ -1,0 +1,17 @@
+"""``bdcouple cnem``: the CNEM process."""
+from __future__ import annotations
+
+from common.errors import SceneError
+from common.transport.participant import ParticipantArgs, run_solver
+
+
+def build_engine(scene):
+    """The CNEM engine for a scene."""
+    if scene.dim == 1:
+        from cnem_solver.bar1d import build_bar
+        return build_bar(scene)
+    raise SceneError("dim", scene.dim, "1 (the 3D CNEM is not built yet)")
+
+
+def main(args: ParticipantArgs) -> None:
+    run_solver(build_engine(args.scene), args.scene, args.run_id, args.out_dir, listen=args.listen, connect=args.connect)

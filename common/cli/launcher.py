@@ -1,0 +1,196 @@
+"""``bdcouple run``: start the scene's processes on this machine, watch them, show progress, collect the run folder.
+
+Each process is started as its own ``bdcouple <role> ...`` command line (so
+``ps`` shows which is which) with its output in ``<run>/logs/<role>.log``.
+If any process fails, the others are stopped and the launcher exits non-zero
+naming the participant that failed first.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+from common.errors import BdcoupleError, ParticipantDied
+from common.io.results import write_run_index
+from common.io.scene import Scene
+from common.transport import protocol as P
+from common.transport.session import Transport, free_tcp_port, local_endpoint
+
+log = logging.getLogger(__name__)
+
+TERMINATE_GRACE = 4.0  # s between SIGTERM and SIGKILL when stopping the other processes
+POLL = 0.05  # s
+
+
+def bdcouple_command() -> list[str]:
+    """The command that starts a bdcouple process: the console script beside this Python, else ``python -m``."""
+    script = Path(sys.executable).parent / "bdcouple"
+    if script.exists():
+        return [str(script)]
+    found = shutil.which("bdcouple")
+    return [found] if found else [sys.executable, "-m", "common.cli.main"]
+
+
+def new_run_id(scene: Scene) -> str:
+    """A run id safe in a key expression: scene name, UTC time, random suffix."""
+    safe = "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in scene.name)
+    return f"{safe}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{uuid.uuid4().hex[:6]}"
+
+
+@dataclass
+class Child:
+    role: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    def tail(self, n: int = 12) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+def describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+def _stop_all(children: list[Child]) -> None:
+    for c in children:
+        if c.proc.poll() is None:
+            c.proc.terminate()
+    deadline = time.monotonic() + TERMINATE_GRACE
+    for c in children:
+        remaining = max(0.0, deadline - time.monotonic())
+        try:
+            c.proc.wait(timeout=remaining)
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
+
+
+class _Progress:
+    """A tqdm bar on stderr (steps/s and ETA), or periodic log lines when stderr is not a terminal."""
+
+    def __init__(self, enabled: bool, label: str):
+        self.enabled = enabled
+        self.bar = None
+        self.label = label
+        self.last_log = 0.0
+
+    def update(self, n: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=self.label, unit="step", dynamic_ncols=True,
+                            mininterval=0.2 if sys.stderr.isatty() else 5.0, file=sys.stderr)
+        self.bar.update(n - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path | None = None) -> tuple[int, Path]:
+    """Run ``scene``; return (exit code, run folder). The scene is already validated."""
+    run_id = new_run_id(scene)
+    run_dir = Path(run_dir) if run_dir is not None else Path(out_root) / run_id
+    (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+    scene_path = run_dir / "scene.toml"
+    scene_path.write_text(scene.text, encoding="utf-8")
+    endpoint = local_endpoint(free_tcp_port())
+    leader = "interface" if scene.model == "coupled" else scene.roles[0]
+    base = bdcouple_command()
+    t0 = time.perf_counter()
+
+    children: list[Child] = []
+    bar = _Progress(progress, scene.name)
+    failed: Child | None = None
+    with Transport(run_id, "launcher", connect=[endpoint], timeout=scene.transport.timeout) as tr:
+        tr.subscribe(P.PROGRESS)
+        try:
+            for role in scene.roles:
+                ep_args = ["--listen", endpoint] if role == leader else ["--connect", endpoint]
+                cmd = base + [role, "--scene", str(scene_path), "--run-id", run_id, "--out", str(run_dir)] + ep_args
+                log_path = run_dir / "logs" / f"{role}.log"
+                with open(log_path, "wb") as fh:
+                    proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                children.append(Child(role, proc, log_path))
+                log.debug("started %s: %s", role, " ".join(cmd))
+            while True:
+                msg = tr.poll(P.PROGRESS)
+                while msg is not None:
+                    bar.update(msg["n"], msg["n_steps"])
+                    msg = tr.poll(P.PROGRESS)
+                codes = {c.role: c.proc.poll() for c in children}
+                bad = [c for c in children if codes[c.role] not in (None, 0)]
+                if bad:
+                    # the root cause is the one that did not just report another's death
+                    bad.sort(key=lambda c: codes[c.role] == ParticipantDied.exit_code)
+                    failed = bad[0]
+                    break
+                if all(code == 0 for code in codes.values()):
+                    break
+                time.sleep(POLL)
+        except KeyboardInterrupt:
+            bar.close()
+            _stop_all(children)
+            log.error("interrupted: stopped all processes; partial results in %s", run_dir)
+            return 130, run_dir
+        finally:
+            if failed is not None or any(c.proc.poll() is None for c in children):
+                _stop_all(children)
+            bar.close()
+
+    wall = time.perf_counter() - t0
+    files = {c.role: f"{c.role}.h5" for c in children if (run_dir / f"{c.role}.h5").exists()}
+    attrs = run_attributes(scene, run_id, wall, failed)
+    try:
+        write_run_index(run_dir, files, scene.text, attrs)
+    except (OSError, BdcoupleError) as exc:  # a failed run may leave files we cannot link
+        log.warning("could not write the run index: %s", exc)
+    if failed is not None:
+        code = failed.proc.returncode
+        log.error("participant '%s' failed (%s); stopped the others. Its log (%s) ends with:\n%s",
+                  failed.role, describe_exit(code), failed.log_path, failed.tail())
+        return ParticipantDied.exit_code, run_dir
+    log.info("run finished in %.1f s: %s", wall, run_dir)
+    return 0, run_dir
+
+
+def run_attributes(scene: Scene, run_id: str, wall: float, failed: Child | None) -> dict:
+    """Root attributes of run.h5: what the report needs to interpret the processes' files."""
+    from common.numerics.model1d import packet_parameters
+
+    b0, b1 = scene.bridge
+    attrs = {"run_id": run_id, "scene_name": scene.name, "model": scene.model, "load_kind": scene.load.kind,
+             "wall_time_s": wall, "status": "ok" if failed is None else "error",
+             "bridge_x0": b0, "bridge_x1": b1, "length": scene.geometry.length}
+    if failed is not None:
+        attrs["failed_role"] = failed.role
+    if scene.model == "coupled":
+        if scene.load.kind == "packet":
+            x0 = packet_parameters(scene)[1]
+            source = "dem" if x0 > b1 else "cnem"
+        else:
+            source = "dem"  # the free end loaded is the DEM's
+        attrs["source_side"] = source
+        attrs["incident_checkpoint"] = "DemCheckPoint" if source == "dem" else "CnemCheckPoint"
+        attrs["transmitted_checkpoint"] = "CnemCheckPoint" if source == "dem" else "DemCheckPoint"
+    return attrs

@@ -1,0 +1,198 @@
+"""The ``bdcouple`` command.
+
+    bdcouple run [SCENE] [--set section.key=value ...]   run a built-in scene or a .toml file
+    bdcouple dem|cnem|interface --scene F --run-id ID --out DIR [--listen EP] [--connect EP]
+    bdcouple scenes [list] | scenes show NAME
+    bdcouple report RUN [--json]
+    bdcouple bench transport
+
+The participant commands are found by name through the
+``bdcouple.participants`` entry points, so this module never imports the
+solver packages and an external adapter can register a role of its own.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from common.errors import BdcoupleError
+
+log = logging.getLogger("bdcouple")
+
+DEFAULT_SCENE = "chain1d-reflection"
+_FALLBACK_PARTICIPANTS = {  # used when the distribution's entry points are not installed (source checkout)
+    "dem": "dem_solver.participant:main",
+    "cnem": "cnem_solver.participant:main",
+    "interface": "interface_server.server:main",
+}
+
+
+def participant_entry(role: str):
+    """The entry point callable of a participant role."""
+    from importlib.metadata import entry_points
+
+    spec = None
+    for ep in entry_points(group="bdcouple.participants"):
+        if ep.name == role:
+            return ep.load()
+    spec = _FALLBACK_PARTICIPANTS[role]
+    module, func = spec.split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def _setup_logging(level: str, role: str | None = None) -> None:
+    fmt = "%(asctime)s %(levelname)s " + (f"[{role}] " if role else "") + "%(name)s: %(message)s"
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), format=fmt, stream=sys.stderr)
+
+
+def _raise_on_sigterm(signum, frame):  # turn SIGTERM into an exception so files are closed
+    raise SystemExit(128 + signum)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bdcouple", description="DEM–CNEM bridging-domain co-simulation over Zenoh")
+    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run a scene (built-in name or .toml file) with all its processes")
+    r.add_argument("scene", nargs="?", default=DEFAULT_SCENE, help=f"scene name or file (default {DEFAULT_SCENE})")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    r.add_argument("--out", type=Path, default=None, help="parent folder of the run folder (default: outputs.dir)")
+    r.add_argument("--run-dir", type=Path, default=None, help="exact run folder to write")
+    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--json", action="store_true", help="print the JSON summary at the end")
+    r.add_argument("--report", action="store_true", help="also write the PNG report")
+
+    for role in ("dem", "cnem", "interface"):
+        q = sub.add_parser(role, help=f"run the {role} process of a run")
+        q.add_argument("--scene", required=True, help="scene name or file")
+        q.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+        q.add_argument("--run-id", required=True)
+        q.add_argument("--out", type=Path, required=True, help="run folder")
+        q.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+        q.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+
+    s = sub.add_parser("scenes", help="list the built-in scenes, or print one")
+    s.add_argument("action", nargs="?", default="list", choices=["list", "show"])
+    s.add_argument("name", nargs="?")
+
+    c = sub.add_parser("check", help="validate a scene and print it resolved")
+    c.add_argument("scene")
+    c.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+
+    rp = sub.add_parser("report", help="plots and summary of a run folder")
+    rp.add_argument("run", type=Path)
+    rp.add_argument("--json", action="store_true", help="print the JSON summary instead of writing plots")
+    rp.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: RUN/report)")
+
+    b = sub.add_parser("bench", help="benchmarks (ratios measured in one run)")
+    b.add_argument("what", choices=["transport"])
+    b.add_argument("--steps", type=int, default=2000)
+    b.add_argument("--json", action="store_true")
+    return p
+
+
+def _cmd_run(a) -> int:
+    from common.cli.launcher import launch
+    from common.io.scene import load_scene
+
+    scene = load_scene(a.scene, a.overrides)
+    out_root = a.out if a.out is not None else Path(scene.outputs.dir)
+    code, run_dir = launch(scene, out_root, progress=not a.no_progress, run_dir=a.run_dir)
+    print(f"run folder: {run_dir}")
+    if code == 0:
+        from common.io.report import make_plots, summarize
+
+        summary = summarize(run_dir)
+        if a.report:
+            for path in make_plots(run_dir):
+                print(f"plot: {path}")
+        if a.json:
+            print(json.dumps(summary, indent=2))
+        else:
+            keys = ("reflected_energy_fraction", "transmitted_energy_fraction", "trapped_energy_fraction",
+                    "reflection_coefficient", "transmission_coefficient", "energy_drift",
+                    "max_constraint_residual", "cond_A", "steps", "wall_time_s")
+            for k in keys:
+                if summary.get(k) is not None:
+                    v = summary[k]
+                    print(f"  {k:30s} {v:.6g}" if isinstance(v, float) else f"  {k:30s} {v}")
+    return code
+
+
+def _cmd_participant(a) -> int:
+    from common.io.scene import load_scene
+    from common.transport.participant import ParticipantArgs
+
+    signal.signal(signal.SIGTERM, _raise_on_sigterm)
+    scene = load_scene(a.scene, a.overrides)
+    a.out.mkdir(parents=True, exist_ok=True)
+    entry = participant_entry(a.command)
+    entry(ParticipantArgs(scene, a.run_id, a.out, a.listen, a.connect))
+    return 0
+
+
+def _cmd_scenes(a) -> int:
+    from common.io.scene import builtin_scene_text, builtin_scenes
+
+    if a.action == "show":
+        if not a.name:
+            raise BdcoupleError("scenes show needs a NAME: " + ", ".join(builtin_scenes()))
+        sys.stdout.write(builtin_scene_text(a.name))
+        return 0
+    for name, desc in builtin_scenes().items():
+        print(f"{name:28s} {desc}")
+    return 0
+
+
+def _cmd_check(a) -> int:
+    from common.io.scene import load_scene
+
+    scene = load_scene(a.scene, a.overrides)
+    sys.stdout.write(scene.text)
+    print(f"# ok: model={scene.model}, processes: {', '.join(scene.roles)}", file=sys.stderr)
+    return 0
+
+
+def _cmd_report(a) -> int:
+    from common.io.report import make_plots, summarize
+
+    if a.json:
+        print(json.dumps(summarize(a.run), indent=2))
+        return 0
+    for path in make_plots(a.run, a.out):
+        print(path)
+    return 0
+
+
+def _cmd_bench(a) -> int:
+    from common.transport.bench import bench_transport, format_table
+
+    rows = bench_transport(steps=a.steps)
+    print(json.dumps(rows, indent=2) if a.json else format_table(rows))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    role = a.command if a.command in ("dem", "cnem", "interface") else None
+    _setup_logging(a.log_level, role)
+    handlers = {"run": _cmd_run, "scenes": _cmd_scenes, "check": _cmd_check, "report": _cmd_report,
+                "bench": _cmd_bench, "dem": _cmd_participant, "cnem": _cmd_participant,
+                "interface": _cmd_participant}
+    try:
+        return handlers[a.command](a)
+    except BdcoupleError as exc:
+        log.error("%s", exc)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

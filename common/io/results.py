@@ -1,0 +1,649 @@
+"""Crash-safe HDF5 results files, one per process, and the run index that ties them together.
+
+This is the only module of bdcouple that imports :mod:`h5py`; everything else
+(the solvers, the interface server, :mod:`common.io.report`) goes through
+:class:`ResultFile` to write and through :func:`read_results` /
+:func:`read_run` to read.
+
+Layout of a run folder::
+
+    run_dir/
+        run.h5        index: root attributes of the run (+ "scene" = the TOML text)
+                      and one HDF5 external link "/<role>" -> "<role file>:/"
+        scene.toml    the scene text, for humans
+        dem.h5        one file per process, written by a ResultFile
+        cnem.h5
+        interface.h5
+
+Crash safety
+------------
+A :class:`ResultFile` is created with ``libver="latest"``; every static dataset
+and every time series is declared first, then :meth:`ResultFile.start` turns
+on SWMR (single-writer / multiple-reader) mode.  From then on HDF5 orders its
+metadata writes so that the file on disk is consistent after every
+:meth:`ResultFile.flush`, whatever happens to the writer afterwards.  A
+process killed by SIGKILL therefore leaves a file that holds every row
+flushed before the kill.
+
+What a reader needs for such a file (established by
+``tests/test_results.py::test_sigkill_*``): the superblock of a file whose
+writer died keeps its "file is open for (SWMR) writing" status flags, so a
+plain ``h5py.File(path, "r")`` fails with "file is already open for write
+(may use <h5clear file> to clear file consistency flags)".  ``locking=False``
+does *not* help (the check is on the flags, not on the OS lock, and the OS
+lock dies with the process).  Opening with ``swmr=True`` does work: an SWMR
+reader accepts the SWMR-write flag and reads the consistent state.  For a
+writer killed *before* :meth:`ResultFile.start` (flags = "open for write"
+only) even ``swmr=True`` fails; :func:`read_results` then clears the status
+flags -- the job of the ``h5clear`` tool -- in a temporary copy (the
+superblock v2/v3 flags byte and its Jenkins lookup3 checksum) and reads the
+copy, with a warning, since such a file was never guaranteed consistent.
+The original file is never modified by a reader.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from common.errors import BdcoupleError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "ResultsError",
+    "ResultFile",
+    "write_run_index",
+    "read_results",
+    "read_run",
+    "RUN_INDEX_NAME",
+    "SCENE_FILE_NAME",
+]
+
+RUN_INDEX_NAME = "run.h5"
+SCENE_FILE_NAME = "scene.toml"
+FORMAT_VERSION = 1
+
+#: Flush automatically when one series holds this many buffered rows ...
+FLUSH_ROWS = 256
+#: ... or when this many seconds have passed since the last flush (checked on append) ...
+FLUSH_SECONDS = 0.5
+#: ... or when the buffers hold this many bytes (large field snapshots).
+FLUSH_BYTES = 32 * 2**20
+#: Target size of one chunk of a time series, bytes.
+_CHUNK_BYTES = 64 * 2**10
+
+_RESERVED_NAMES = frozenset({"attrs", "dataset_attrs"})
+
+
+class ResultsError(BdcoupleError):
+    """A results file cannot be written or read as asked (bad name, shape, order of calls, corrupt file)."""
+
+
+# --------------------------------------------------------------------------- attributes
+
+
+def _encode_attr(key: str, value: Any) -> Any:
+    """Turn a Python value into something h5py stores as an attribute.
+
+    str, bool, int, float, numpy scalars and small arrays are stored as they
+    are; lists/tuples become arrays (lists of str become variable-length
+    UTF-8 string arrays); dicts are JSON-encoded strings (decoded again by
+    :func:`read_results`).  ``None`` is not representable and is skipped by
+    the callers.
+    """
+    if isinstance(value, Mapping):
+        return json.dumps(value, sort_keys=True, default=_json_default)
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, (str, bytes, bool, int, float, np.generic)):
+        return value
+    if isinstance(value, (list, tuple, np.ndarray)):
+        arr = np.asarray(value)
+        if arr.dtype.kind in "OUS":
+            return np.array([str(v) for v in arr.ravel()], dtype=h5py.string_dtype("utf-8")).reshape(arr.shape)
+        return arr
+    raise ResultsError(f"attribute '{key}' has unsupported type {type(value).__name__}: {value!r}")
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def _write_attrs(target: h5py.AttributeManager, attrs: Mapping[str, Any] | None) -> None:
+    for key, value in (attrs or {}).items():
+        if value is None:
+            log.debug("attribute %r is None: not written", key)
+            continue
+        target[str(key)] = _encode_attr(str(key), value)
+
+
+def _decode_attr(value: Any) -> Any:
+    """Inverse of :func:`_encode_attr`: numpy scalars -> Python scalars, bytes -> str, JSON objects -> dict."""
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", errors="replace")
+    if isinstance(value, str):
+        s = value.lstrip()
+        if s.startswith("{"):
+            try:
+                decoded = json.loads(value)
+            except ValueError:
+                return value
+            if isinstance(decoded, dict):
+                return decoded
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray) and value.dtype.kind in "OS":
+        return np.array([v.decode("utf-8", errors="replace") if isinstance(v, bytes) else str(v)
+                         for v in value.ravel()], dtype=str).reshape(value.shape)
+    return value
+
+
+def _read_attrs(source: h5py.AttributeManager) -> dict[str, Any]:
+    return {str(k): _decode_attr(v) for k, v in source.items()}
+
+
+def _check_name(name: str) -> str:
+    if not isinstance(name, str) or not name.strip("/"):
+        raise ResultsError(f"dataset name must be a non-empty string, got {name!r}")
+    clean = name.strip("/")
+    if clean in _RESERVED_NAMES:
+        raise ResultsError(f"dataset name '{clean}' is reserved (it is a key of read_results())")
+    return clean
+
+
+# --------------------------------------------------------------------------- writer
+
+
+class ResultFile:
+    """One process's results file. Crash-safe: a process killed with SIGKILL mid-run
+    leaves a file that opens and holds every row flushed before the kill.
+
+    Life cycle::
+
+        rf = ResultFile(path, "dem", {"run_id": ..., "dt": 1e-7, "n_steps": 5000, "model": "coupled", "dim": 1})
+        rf.static("checkpoints/names", ["DemCheckPoint"])        # fixed data
+        rf.series("time")                                          # (n,) float64
+        rf.series("checkpoints/velocity", shape=(k,))              # (n, k)
+        rf.start()                                                 # SWMR on: no more declarations
+        for each step:
+            rf.append("time", t); rf.append("checkpoints/velocity", v)   # buffered
+        rf.close({"status": "ok", "wall_time_s": 12.3})
+
+    Rows are buffered in memory and written by :meth:`flush`, which runs by
+    itself when a series holds :data:`FLUSH_ROWS` rows, when the buffers hold
+    :data:`FLUSH_BYTES` bytes, or on the first :meth:`append` that comes
+    :data:`FLUSH_SECONDS` after the previous flush.  There is no background
+    thread: a process about to block for a long time (waiting for a peer)
+    should call :meth:`flush` itself if its latest rows must survive a kill
+    during the wait.
+
+    Used as a context manager, a clean exit closes with ``{"status": "ok"}``
+    and an exception closes with ``{"status": "error", "error": "<type>: <msg>"}``
+    (unless :meth:`close` was already called).  The instance is not thread-safe.
+    """
+
+    def __init__(self, path: str | os.PathLike, role: str, attrs: Mapping[str, Any] | None = None):
+        """Create (truncate) the file at ``path`` and write the root attributes.
+
+        Parameters
+        ----------
+        path : file to create; its parent folder is created if needed.
+        role : "dem", "cnem" or "interface"; stored as root attribute ``role``.
+        attrs : root attributes (str, numbers, small arrays; dicts are JSON-encoded; None values skipped).
+        """
+        self.path = Path(path)
+        self.role = str(role)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._f: h5py.File | None = h5py.File(self.path, "w", libver="latest")
+        except OSError as exc:
+            raise ResultsError(f"cannot create results file {self.path}: {exc}") from exc
+        _write_attrs(self._f.attrs, {"format_version": FORMAT_VERSION, **dict(attrs or {}), "role": self.role})
+        self._series: dict[str, h5py.Dataset] = {}
+        self._row_shape: dict[str, tuple[int, ...]] = {}
+        self._dtype: dict[str, np.dtype] = {}
+        self._written: dict[str, int] = {}
+        self._buffers: dict[str, list[np.ndarray]] = {}
+        self._buffered_bytes = 0
+        self._max_buffered_rows = 0
+        self._last_flush = time.monotonic()
+        self._started = False
+        self._closed = False
+        log.debug("created results file %s (role %s)", self.path, self.role)
+
+    # ---------------------------------------------------------------- declarations
+
+    def _require_declaring(self, what: str) -> h5py.File:
+        if self._closed or self._f is None:
+            raise ResultsError(f"{self.path}: cannot {what}: file is closed")
+        if self._started:
+            raise ResultsError(f"{self.path}: cannot {what} after start() (SWMR mode allows no new objects)")
+        return self._f
+
+    def static(self, name: str, array: Any, attrs: Mapping[str, Any] | None = None) -> None:
+        """Write a fixed dataset, e.g. ``"fields/x"`` (N,) m or ``"checkpoints/names"`` (k,) str.
+
+        ``array`` is anything :func:`numpy.asarray` accepts; a list/array of
+        str is stored as variable-length UTF-8 strings.  Must be called
+        before :meth:`start`.
+        """
+        f = self._require_declaring(f"write static dataset '{name}'")
+        name = _check_name(name)
+        if name in f:
+            raise ResultsError(f"{self.path}: dataset '{name}' already exists")
+        arr = np.asarray(array)
+        if arr.dtype.kind in "OUS":
+            arr = np.array([str(v) for v in arr.ravel()], dtype=h5py.string_dtype("utf-8")).reshape(arr.shape)
+        ds = f.create_dataset(name, data=arr)
+        _write_attrs(ds.attrs, attrs)
+
+    def series(self, name: str, shape: tuple = (), dtype: Any = "f8",
+               attrs: Mapping[str, Any] | None = None) -> None:
+        """Declare a time series: a dataset of shape ``(0, *shape)``, maxshape ``(None, *shape)``, chunked.
+
+        ``name`` may contain "/" groups (``"energy/kinetic"``,
+        ``"checkpoints/velocity"``).  Each :meth:`append` adds one row of
+        shape ``shape``.  Float series are filled with NaN, so a row whose
+        extent reached the disk but whose data did not is recognisable.
+        Must be called before :meth:`start`.
+        """
+        f = self._require_declaring(f"declare series '{name}'")
+        name = _check_name(name)
+        if name in f:
+            raise ResultsError(f"{self.path}: dataset '{name}' already exists")
+        try:
+            row_shape = tuple(int(s) for s in (shape if isinstance(shape, (tuple, list)) else (shape,)))
+        except (TypeError, ValueError) as exc:
+            raise ResultsError(f"series '{name}': shape must be a tuple of ints, got {shape!r}") from exc
+        if any(s < 0 for s in row_shape):
+            raise ResultsError(f"series '{name}': negative dimension in shape {row_shape}")
+        dt = np.dtype(dtype)
+        if dt.kind not in "biufc":
+            raise ResultsError(f"series '{name}': dtype must be numeric or bool, got {dt}")
+        row_bytes = max(1, int(np.prod(row_shape, dtype=np.int64)) * dt.itemsize)
+        chunk_rows = int(min(1024, max(1, _CHUNK_BYTES // row_bytes)))
+        fill = np.nan if dt.kind in "fc" else 0
+        ds = f.create_dataset(name, shape=(0, *row_shape), maxshape=(None, *row_shape),
+                              chunks=(chunk_rows, *[max(1, s) for s in row_shape]), dtype=dt, fillvalue=fill)
+        _write_attrs(ds.attrs, attrs)
+        self._series[name] = ds
+        self._row_shape[name] = row_shape
+        self._dtype[name] = dt
+        self._written[name] = 0
+        self._buffers[name] = []
+
+    def start(self) -> None:
+        """End the declarations and switch to SWMR write mode (``f.swmr_mode = True``).
+
+        From here on the file on disk is consistent after every flush.  Calling it twice is harmless.
+        """
+        if self._started:
+            return
+        f = self._require_declaring("start")
+        f.flush()
+        f.swmr_mode = True
+        self._started = True
+        self._last_flush = time.monotonic()
+        log.debug("%s: SWMR write mode on", self.path)
+
+    # ---------------------------------------------------------------- rows
+
+    def append(self, name: str, value: Any) -> None:
+        """Buffer one row of series ``name`` (a copy of ``value``, so the caller may reuse its array).
+
+        Different series may receive different numbers of rows (fields are
+        sampled less often than energies).  May trigger :meth:`flush`.
+        """
+        if self._closed:
+            raise ResultsError(f"{self.path}: append('{name}') on a closed file")
+        key = name.strip("/") if isinstance(name, str) else name
+        buf = self._buffers.get(key)
+        if buf is None:
+            raise ResultsError(f"{self.path}: series '{name}' was not declared (declared: {sorted(self._series)})")
+        try:
+            row = np.array(value, dtype=self._dtype[key], copy=True)
+        except (TypeError, ValueError) as exc:
+            raise ResultsError(f"{self.path}: series '{key}': cannot convert {type(value).__name__} "
+                               f"to {self._dtype[key]}: {exc}") from exc
+        if row.shape != self._row_shape[key]:
+            raise ResultsError(f"{self.path}: series '{key}' expects rows of shape {self._row_shape[key]}, "
+                               f"got {row.shape}")
+        buf.append(row)
+        self._buffered_bytes += row.nbytes
+        if len(buf) > self._max_buffered_rows:
+            self._max_buffered_rows = len(buf)
+        if (self._max_buffered_rows >= FLUSH_ROWS or self._buffered_bytes >= FLUSH_BYTES
+                or time.monotonic() - self._last_flush >= FLUSH_SECONDS):
+            self.flush()
+
+    def rows(self, name: str) -> int:
+        """Number of rows of series ``name`` appended so far (written + buffered)."""
+        key = name.strip("/")
+        if key not in self._series:
+            raise ResultsError(f"{self.path}: series '{name}' was not declared")
+        return self._written[key] + len(self._buffers[key])
+
+    def flush(self) -> None:
+        """Write every buffered row (resize + assign per series), flush each dataset and the file.
+
+        After it returns, the rows are on disk in a consistent state (in SWMR
+        mode, i.e. after :meth:`start`) and survive a SIGKILL of the process.
+        """
+        if self._closed or self._f is None:
+            return
+        for key, buf in self._buffers.items():
+            if not buf:
+                continue
+            ds = self._series[key]
+            n0 = self._written[key]
+            block = np.stack(buf) if len(buf) > 1 else buf[0][np.newaxis, ...]
+            ds.resize(n0 + block.shape[0], axis=0)
+            ds[n0:n0 + block.shape[0]] = block
+            ds.flush()
+            self._written[key] = n0 + block.shape[0]
+            buf.clear()
+        self._f.flush()
+        self._buffered_bytes = 0
+        self._max_buffered_rows = 0
+        self._last_flush = time.monotonic()
+
+    # ---------------------------------------------------------------- closing
+
+    def close(self, final_attrs: Mapping[str, Any] | None = None) -> None:
+        """Flush and close; then, if ``final_attrs``, reopen in "a" mode (not SWMR) and write them as root attributes.
+
+        Typical final attributes: ``status`` ("ok"/"error"), ``wall_time_s``,
+        ``error`` (message).  Idempotent: later calls do nothing.
+        """
+        if self._closed:
+            return
+        try:
+            self.flush()
+        finally:
+            self._closed = True
+            f, self._f = self._f, None
+            if f is not None:
+                f.close()
+        if final_attrs:
+            try:
+                with h5py.File(self.path, "a", libver="latest") as g:
+                    _write_attrs(g.attrs, final_attrs)
+            except OSError as exc:
+                raise ResultsError(f"cannot write final attributes to {self.path}: {exc}") from exc
+        log.debug("closed results file %s", self.path)
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` has run."""
+        return self._closed
+
+    def __enter__(self) -> "ResultFile":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._closed:
+            return
+        if exc_type is None:
+            self.close({"status": "ok"})
+        else:
+            self.close({"status": "error", "error": f"{exc_type.__name__}: {exc}"})
+
+    def __repr__(self) -> str:
+        state = "closed" if self._closed else ("swmr" if self._started else "declaring")
+        return f"ResultFile({str(self.path)!r}, role={self.role!r}, {state})"
+
+
+# --------------------------------------------------------------------------- run index
+
+
+def _resolve_member(run_dir: Path, p: str | os.PathLike) -> Path:
+    """Absolute path of a process file given to :func:`write_run_index` (relative paths: to run_dir, else to cwd)."""
+    p = Path(p)
+    if p.is_absolute():
+        return p
+    in_run = run_dir / p
+    if in_run.exists() or not p.exists():
+        return in_run.resolve()
+    return p.resolve()
+
+
+def write_run_index(run_dir: str | os.PathLike, files: Mapping[str, str | os.PathLike],
+                    scene_text: str, attrs: Mapping[str, Any] | None = None) -> Path:
+    """Write ``run_dir/run.h5`` (the run index) and ``run_dir/scene.toml``; return the path of run.h5.
+
+    run.h5 holds the root attributes ``attrs`` (model, source_side,
+    load_kind, wall_time_s, steps, dt, ...) plus ``scene`` = ``scene_text``,
+    and for each ``role -> file`` of ``files`` an :class:`h5py.ExternalLink`
+    ``"/<role>" -> (<file relative to run_dir>, "/")``, so that the folder can
+    be moved as a whole.  A relative file path is taken relative to
+    ``run_dir`` (or to the current directory if it exists only there).  The
+    process files need not exist yet.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    index = run_dir / RUN_INDEX_NAME
+    root = run_dir.resolve()
+    with h5py.File(index, "w", libver="latest") as f:
+        _write_attrs(f.attrs, {"format_version": FORMAT_VERSION, **dict(attrs or {})})
+        f.attrs["scene"] = str(scene_text)
+        for role, file in files.items():
+            role = _check_name(str(role))
+            target = _resolve_member(run_dir, file)
+            rel = Path(os.path.relpath(target, root)).as_posix()
+            f[role] = h5py.ExternalLink(rel, "/")
+    (run_dir / SCENE_FILE_NAME).write_text(str(scene_text), encoding="utf-8")
+    log.debug("wrote run index %s with roles %s", index, sorted(files))
+    return index
+
+
+# --------------------------------------------------------------------------- reading
+
+
+# Superblock versions 2 and 3: signature(8) version(1) sizeof_offsets(1) sizeof_lengths(1) flags(1)
+# base(O) ext(O) eof(O) root(O) checksum(4).  Flag bits: 0x01 open for write, 0x04 open for SWMR write.
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_SB_FLAGS_OFFSET = 11
+
+
+def _rot(x: int, k: int) -> int:
+    return ((x << k) | (x >> (32 - k))) & 0xFFFFFFFF
+
+
+def _lookup3(data: bytes, initval: int = 0) -> int:
+    """Bob Jenkins' lookup3 ``hashlittle``, the checksum HDF5 uses for its metadata."""
+    m = 0xFFFFFFFF
+    length = len(data)
+    a = b = c = (0xDEADBEEF + length + initval) & m
+    i = 0
+    while length > 12:
+        a = (a + int.from_bytes(data[i:i + 4], "little")) & m
+        b = (b + int.from_bytes(data[i + 4:i + 8], "little")) & m
+        c = (c + int.from_bytes(data[i + 8:i + 12], "little")) & m
+        a = (a - c) & m; a ^= _rot(c, 4); c = (c + b) & m    # noqa: E702
+        b = (b - a) & m; b ^= _rot(a, 6); a = (a + c) & m    # noqa: E702
+        c = (c - b) & m; c ^= _rot(b, 8); b = (b + a) & m    # noqa: E702
+        a = (a - c) & m; a ^= _rot(c, 16); c = (c + b) & m   # noqa: E702
+        b = (b - a) & m; b ^= _rot(a, 19); a = (a + c) & m   # noqa: E702
+        c = (c - b) & m; c ^= _rot(b, 4); b = (b + a) & m    # noqa: E702
+        i += 12
+        length -= 12
+    if length == 0:
+        return c
+    tail = data[i:] + bytes(12 - length)
+    a = (a + int.from_bytes(tail[0:4], "little")) & m
+    b = (b + int.from_bytes(tail[4:8], "little")) & m
+    c = (c + int.from_bytes(tail[8:12], "little")) & m
+    c ^= b; c = (c - _rot(b, 14)) & m   # noqa: E702
+    a ^= c; a = (a - _rot(c, 11)) & m   # noqa: E702
+    b ^= a; b = (b - _rot(a, 25)) & m   # noqa: E702
+    c ^= b; c = (c - _rot(b, 16)) & m   # noqa: E702
+    a ^= c; a = (a - _rot(c, 4)) & m    # noqa: E702
+    b ^= a; b = (b - _rot(a, 14)) & m   # noqa: E702
+    c ^= b; c = (c - _rot(b, 24)) & m   # noqa: E702
+    return c
+
+
+def superblock_status_flags(path: str | os.PathLike) -> int | None:
+    """File consistency flags of a superblock v2/v3 at offset 0 (0x01 write, 0x04 SWMR write), or None."""
+    with open(path, "rb") as fh:
+        head = fh.read(12)
+    if len(head) < 12 or head[:8] != _HDF5_SIGNATURE or head[8] not in (2, 3):
+        return None
+    return head[_SB_FLAGS_OFFSET]
+
+
+def _clear_status_flags(path: Path) -> None:
+    """Zero the superblock status flags of ``path`` in place and fix the superblock checksum (like ``h5clear -s``)."""
+    with open(path, "r+b") as fh:
+        head = fh.read(12)
+        if len(head) < 12 or head[:8] != _HDF5_SIGNATURE or head[8] not in (2, 3):
+            raise ResultsError(f"{path}: not an HDF5 file with a version 2/3 superblock at offset 0")
+        size_off = head[9]
+        sb_len = 12 + 4 * size_off
+        fh.seek(0)
+        sb = bytearray(fh.read(sb_len + 4))
+        if len(sb) != sb_len + 4:
+            raise ResultsError(f"{path}: truncated superblock")
+        stored = int.from_bytes(sb[sb_len:], "little")
+        if _lookup3(bytes(sb[:sb_len])) != stored:
+            raise ResultsError(f"{path}: superblock checksum mismatch, file is corrupt")
+        sb[_SB_FLAGS_OFFSET] = 0
+        sb[sb_len:] = _lookup3(bytes(sb[:sb_len])).to_bytes(4, "little")
+        fh.seek(0)
+        fh.write(sb)
+
+
+def _read_open_file(f: h5py.File) -> dict[str, Any]:
+    out: dict[str, Any] = {"attrs": _read_attrs(f.attrs), "dataset_attrs": {}}
+
+    def visit(name: str, obj: Any) -> None:
+        if isinstance(obj, h5py.Dataset):
+            if h5py.check_string_dtype(obj.dtype) is not None:
+                raw = obj.asstr()[()]
+                arr = np.array(raw, dtype=str) if np.ndim(raw) else np.array(str(raw))
+            else:
+                arr = obj[()]
+            out[name] = np.asarray(arr)
+            if len(obj.attrs):
+                out["dataset_attrs"][name] = _read_attrs(obj.attrs)
+
+    f.visititems(visit)
+    return out
+
+
+def read_results(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a whole results file into memory.
+
+    Returns ``{"attrs": {root attributes}, "dataset_attrs": {dataset path: {attributes}},
+    "<dataset path>": np.ndarray, ...}`` with dataset paths like
+    ``"energy/kinetic"`` (no leading "/").  Numeric attributes come back as
+    Python scalars or arrays, strings as str (JSON objects as dict), string
+    datasets as numpy ``str`` arrays.  A file without a ``status`` attribute
+    was not closed with final attributes (the writer may still be running or
+    may have been killed).
+
+    Works on files of a running SWMR writer and of a writer killed by
+    SIGKILL: tries a plain read-only open, then an SWMR-reader open
+    (``swmr=True``), then -- for a writer that died before SWMR mode -- a
+    temporary copy with cleared superblock status flags (logged as a
+    warning; the copy's content is whatever reached the disk).
+
+    Raises FileNotFoundError (with the path) if there is no file, and
+    :class:`ResultsError` if it cannot be read as HDF5.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"results file not found: {path}")
+    errors: list[str] = []
+    for mode, kwargs in (("plain", {}), ("swmr", {"swmr": True})):
+        try:
+            f = h5py.File(path, "r", **kwargs)
+        except OSError as exc:
+            errors.append(f"{mode}: {exc}")
+            continue
+        with f:
+            data = _read_open_file(f)
+        if mode != "plain":
+            log.info("%s: opened as SWMR reader (writer still running or killed)", path)
+        return data
+    flags = superblock_status_flags(path)
+    if not flags:
+        raise ResultsError(f"cannot read results file {path}: {'; '.join(errors)}")
+    log.warning("%s: status flags 0x%02x set and no SWMR writer: reading a copy with cleared flags "
+                "(the writer died before SWMR mode; content may be incomplete)", path, flags)
+    fd, tmp_name = tempfile.mkstemp(suffix=".h5", prefix="bdcouple-read-")
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        shutil.copyfile(path, tmp)
+        _clear_status_flags(tmp)
+        try:
+            with h5py.File(tmp, "r") as f:
+                return _read_open_file(f)
+        except OSError as exc:
+            errors.append(f"cleared-flags copy: {exc}")
+            raise ResultsError(f"cannot read results file {path}: {'; '.join(errors)}") from exc
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_run(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """Read a run folder written around :func:`write_run_index`.
+
+    Returns ``{"attrs": run.h5 root attributes (without "scene"), "scene": TOML text,
+    "roles": [linked roles read], "missing_roles": [linked roles whose file is absent],
+    "<role>": read_results(<role file>), ...}``.  Each process file is opened
+    directly (not through the external link) so that files of killed SWMR
+    writers are readable.  A linked file that does not exist is logged and
+    listed in ``missing_roles``.
+
+    Raises FileNotFoundError (with the path) if the folder or its run.h5 is missing.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"run folder not found: {run_dir}")
+    index = run_dir / RUN_INDEX_NAME
+    if not index.is_file():
+        raise FileNotFoundError(f"run index not found: {index}")
+    links: dict[str, str] = {}
+    try:
+        with h5py.File(index, "r") as f:
+            attrs = _read_attrs(f.attrs)
+            for key in f.keys():
+                link = f.get(key, getlink=True)
+                if isinstance(link, h5py.ExternalLink):
+                    links[key] = link.filename
+    except OSError as exc:
+        raise ResultsError(f"cannot read run index {index}: {exc}") from exc
+    scene = attrs.pop("scene", None)
+    if scene is None and (run_dir / SCENE_FILE_NAME).is_file():
+        scene = (run_dir / SCENE_FILE_NAME).read_text(encoding="utf-8")
+    out: dict[str, Any] = {"attrs": attrs, "scene": scene if scene is not None else "",
+                           "roles": [], "missing_roles": []}
+    for role, filename in links.items():
+        p = Path(filename)
+        target = p if p.is_absolute() else run_dir / p
+        if not target.is_file():
+            log.warning("run %s: file of role '%s' not found: %s", run_dir, role, target)
+            out["missing_roles"].append(role)
+            continue
+        out[role] = read_results(target)
+        out["roles"].append(role)
+    return out

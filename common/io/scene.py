@@ -1,0 +1,538 @@
+"""Scene files: one TOML file for the whole run, parsed into frozen dataclasses.
+
+A scene has a section per concern (geometry, material, dem, cnem, regions,
+coupling, load, bc, time, outputs, transport). Quantities may carry units
+(``"20 mm"``, ``"72.5 GPa"``, ``"0.5 us"``) or be plain SI numbers; they are
+converted to SI here, once. Validation names the bad field, its value and the
+allowed range (:class:`common.errors.SceneError`).
+
+Built-in scenes live in ``common/io/scenes/*.toml``. ``--set section.key=value``
+overrides are applied to the raw table before validation, so they are checked
+exactly like the file.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+from common.errors import SceneError, UnitError
+from common.io.units import parse_quantity
+
+MODELS = ("coupled", "dem", "cnem")
+WEIGHTS = ("constant", "linear", "cubic")
+FORCE_WEIGHTINGS = ("bond", "particle")
+LOAD_KINDS = ("packet", "step", "velocity", "none")
+GEOMETRIES = ("bar1d",)
+
+
+# --------------------------------------------------------------------------- sections
+@dataclass(frozen=True)
+class Geometry:
+    """Body shape. ``bar1d``: a bar along x in [0, length] of circular cross-section."""
+
+    kind: str = "bar1d"
+    length: float = 0.02  # m
+    diameter: float = 0.002  # m
+
+    @property
+    def area(self) -> float:
+        """Cross-section area, m^2."""
+        return math.pi * self.diameter**2 / 4.0
+
+
+@dataclass(frozen=True)
+class Material:
+    """Isotropic linear elastic material (SI)."""
+
+    E: float = 72.5e9  # Pa
+    nu: float = 0.17
+    rho: float = 2200.0  # kg/m^3
+
+    @property
+    def bar_speed(self) -> float:
+        """sqrt(E/rho), m/s."""
+        return math.sqrt(self.E / self.rho)
+
+
+@dataclass(frozen=True)
+class DEM:
+    """Discrete model. In 1D the chain spacing is ``2 * mean_radius``."""
+
+    mean_radius: float = 5e-5  # m
+
+
+@dataclass(frozen=True)
+class CNEM:
+    """Continuum model; ``h`` is the nodal spacing h_C."""
+
+    h: float = 4e-4  # m
+
+
+@dataclass(frozen=True)
+class Regions:
+    """Model extents along x. The DEM occupies [dem_start, length], the CNEM
+    [0, dem_start + L_B]; the bridging zone is [dem_start, dem_start + L_B]."""
+
+    dem_start: float = 0.01  # m
+
+
+@dataclass(frozen=True)
+class Coupling:
+    """Bridging-domain parameters (paper section 4.2 names).
+
+    ``weight``: continuum weight alpha over the bridging zone (constant, linear
+    or C1 cubic), clipped to [eps, 1 - eps]; ``alpha``: its value for
+    ``constant``; ``l``: junction length (0 = L2 coupling, None in the file as
+    ``"auto"`` = h_B); ``h_B``: mediator spacing; ``L_B``: bridging width;
+    ``force_weighting``: ``bond`` (each bond at its midpoint, energy
+    conserving) or ``particle`` (each particle's force by its own weight, as
+    paper eq. 69 is written).
+    """
+
+    weight: str = "cubic"
+    alpha: float = 0.5
+    eps: float = 0.05
+    l: float | None = None  # m; None = auto (= h_B)
+    h_B: float = 2e-4  # m
+    L_B: float = 2e-3  # m
+    force_weighting: str = "bond"
+
+    @property
+    def junction_length(self) -> float:
+        """The junction length l actually used (``auto`` resolved to h_B), m."""
+        return self.h_B if self.l is None else self.l
+
+
+@dataclass(frozen=True)
+class Load:
+    """Loading.
+
+    ``packet``: a Gaussian-modulated wave packet u = magnitude exp(-((x-x0)/width)^2)
+    cos(k (x-x0)) moving in ``direction`` (-1 toward -x), with k from
+    ``wavelength`` or ``kh`` (k times h_C); ``step``: an axial force
+    ``magnitude`` (N) at the free end x = length, ramped over ``rise_time``
+    then held; ``velocity``: uniform initial velocity ``magnitude`` (m/s).
+    """
+
+    kind: str = "step"
+    magnitude: float = 1000.0  # m (packet), N (step), m/s (velocity)
+    rise_time: float = 0.0  # s
+    center: float | None = None  # m (packet); None = middle of the source model's pure part
+    width: float | None = None  # m (packet); None = one wavelength
+    wavelength: float | None = None  # m (packet)
+    kh: float | None = None  # k * h_C (packet)
+    direction: int = -1
+
+
+@dataclass(frozen=True)
+class BC:
+    """Boundary conditions: which bar ends are clamped ("left" = x = 0, "right" = x = length)."""
+
+    clamped: tuple[str, ...] = ("left",)
+
+
+@dataclass(frozen=True)
+class Time:
+    """Time integration. ``dt`` None = the critical step times ``safety``."""
+
+    duration: float = 1e-5  # s
+    safety: float = 0.8
+    dt: float | None = None  # s
+    allow_unstable: bool = False
+
+
+@dataclass(frozen=True)
+class CheckPoint:
+    """A probe: the model's dof nearest to x (1D)."""
+
+    name: str
+    model: str
+    x: float  # m
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """What is written. ``interval``: steps between time-series samples;
+    ``field_interval``: steps between field snapshots; ``checkpoints``: empty =
+    the paper's four (CnemCheckPoint, OverlapCnemCheckPoint,
+    OverlapDemCheckPoint, DemCheckPoint) placed automatically."""
+
+    interval: int = 1
+    field_interval: int = 10
+    checkpoints: tuple[CheckPoint, ...] = ()
+    dir: str = "runs"
+
+
+@dataclass(frozen=True)
+class Transport:
+    """Messaging timeouts (s)."""
+
+    timeout: float = 30.0
+    handshake_timeout: float = 120.0
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A whole run. ``text`` is the resolved TOML (overrides applied) that produced it."""
+
+    name: str
+    description: str
+    model: str
+    dim: int
+    geometry: Geometry
+    material: Material
+    dem: DEM
+    cnem: CNEM
+    regions: Regions
+    coupling: Coupling
+    load: Load
+    bc: BC
+    time: Time
+    outputs: Outputs
+    transport: Transport
+    text: str = field(default="", repr=False, compare=False)
+
+    # ---- derived extents (m)
+    @property
+    def bridge(self) -> tuple[float, float]:
+        """Bridging zone [b0, b1] along x (coupled model)."""
+        b0 = self.regions.dem_start
+        return (b0, b0 + self.coupling.L_B)
+
+    @property
+    def dem_extent(self) -> tuple[float, float] | None:
+        """[x0, x1] of the DEM, or None when the model has no DEM."""
+        if self.model == "cnem":
+            return None
+        return (0.0 if self.model == "dem" else self.regions.dem_start, self.geometry.length)
+
+    @property
+    def cnem_extent(self) -> tuple[float, float] | None:
+        """[x0, x1] of the CNEM, or None when the model has no CNEM."""
+        if self.model == "dem":
+            return None
+        return (0.0, self.geometry.length if self.model == "cnem" else self.bridge[1])
+
+    @property
+    def roles(self) -> tuple[str, ...]:
+        """The processes this scene runs."""
+        return {"coupled": ("dem", "cnem", "interface"), "dem": ("dem",), "cnem": ("cnem",)}[self.model]
+
+
+# --------------------------------------------------------------------------- schema
+# field -> (dimension or python type, allowed description)
+_Q = "quantity"
+
+_SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
+    "geometry": {"kind": ("choice:" + ",".join(GEOMETRIES), ""), "length": ("length", ">0"),
+                 "diameter": ("length", ">0")},
+    "material": {"E": ("pressure", ">0"), "nu": ("dimensionless", "[0,0.5)"), "rho": ("density", ">0")},
+    "dem": {"mean_radius": ("length", ">0")},
+    "cnem": {"h": ("length", ">0")},
+    "regions": {"dem_start": ("length", ">=0")},
+    "coupling": {"weight": ("choice:" + ",".join(WEIGHTS), ""), "alpha": ("dimensionless", "(0,1)"),
+                 "eps": ("dimensionless", "(0,0.5)"), "l": ("length|auto", ">=0"), "h_B": ("length", ">0"),
+                 "L_B": ("length", ">0"), "force_weighting": ("choice:" + ",".join(FORCE_WEIGHTINGS), "")},
+    "load": {"kind": ("choice:" + ",".join(LOAD_KINDS), ""), "magnitude": ("any", ""),
+             "rise_time": ("time", ">=0"), "center": ("length|auto", ""), "width": ("length|auto", ">0"),
+             "wavelength": ("length|auto", ">0"), "kh": ("dimensionless|auto", ">0"), "direction": ("int", "-1 or 1")},
+    "bc": {"clamped": ("list", "")},
+    "time": {"duration": ("time", ">0"), "safety": ("dimensionless", "(0,1]"), "dt": ("time|auto", ">0"),
+             "allow_unstable": ("bool", "")},
+    "outputs": {"interval": ("int", ">=1"), "field_interval": ("int", ">=1"), "checkpoints": ("list", ""),
+                "dir": ("str", "")},
+    "transport": {"timeout": ("time", ">0"), "handshake_timeout": ("time", ">0")},
+}
+_TOP = {"name", "description", "model", "dim"}
+_LOAD_MAGNITUDE_DIM = {"packet": "length", "step": "force", "velocity": "velocity", "none": "dimensionless"}
+
+
+def _check_range(fieldname: str, raw: object, v: float, rule: str) -> None:
+    ok = True
+    if rule == ">0":
+        ok = v > 0
+    elif rule == ">=0":
+        ok = v >= 0
+    elif rule == ">=1":
+        ok = v >= 1
+    elif rule.startswith(("(", "[")):
+        lo, hi = (float(t) for t in rule[1:-1].split(","))
+        ok = (v > lo if rule[0] == "(" else v >= lo) and (v < hi if rule[-1] == ")" else v <= hi)
+    if not ok:
+        raise SceneError(fieldname, raw, f"must be {rule}")
+
+
+def _convert(section: str, key: str, raw: object) -> Any:
+    kind, rule = _SCHEMA[section][key]
+    fname = f"{section}.{key}"
+    if kind.startswith("choice:"):
+        choices = kind[len("choice:"):].split(",")
+        if raw not in choices:
+            raise SceneError(fname, raw, "one of " + ", ".join(choices))
+        return raw
+    if kind == "int":
+        if isinstance(raw, bool) or not isinstance(raw, int):
+            raise SceneError(fname, raw, "an integer " + rule)
+        if rule == "-1 or 1":
+            if raw not in (-1, 1):
+                raise SceneError(fname, raw, rule)
+        else:
+            _check_range(fname, raw, raw, rule)
+        return raw
+    if kind == "bool":
+        if not isinstance(raw, bool):
+            raise SceneError(fname, raw, "true or false")
+        return raw
+    if kind == "str":
+        if not isinstance(raw, str):
+            raise SceneError(fname, raw, "a string")
+        return raw
+    if kind in ("list", "any"):
+        return raw
+    auto = kind.endswith("|auto")
+    dim = kind.split("|")[0]
+    if auto and raw == "auto":
+        return None
+    try:
+        v = parse_quantity(raw, dim, field=fname)
+    except UnitError as exc:
+        raise SceneError(fname, raw, str(exc) + (" (or \"auto\")" if auto else "")) from None
+    if rule:
+        _check_range(fname, raw, v, rule)
+    return v
+
+
+def _defaults(cls) -> dict:
+    return {f.name: f.default for f in dataclasses.fields(cls)}
+
+
+def build_scene(raw: dict, text: str = "") -> Scene:
+    """Validate a raw scene table (as read from TOML) and return the :class:`Scene`."""
+    if not isinstance(raw, dict):
+        raise SceneError("<scene>", type(raw).__name__, "a TOML table")
+    for key in raw:
+        if key not in _TOP and key not in _SCHEMA:
+            raise SceneError(key, raw[key], "unknown section or key; known: "
+                             + ", ".join(sorted(_TOP | set(_SCHEMA))))
+    name = raw.get("name", "unnamed")
+    model = raw.get("model", "coupled")
+    if model not in MODELS:
+        raise SceneError("model", model, "one of " + ", ".join(MODELS))
+    dim = raw.get("dim", 1)
+    if dim not in (1,):
+        raise SceneError("dim", dim, "1 (3D scenes arrive with the 3D solvers)")
+
+    conv: dict[str, dict] = {}
+    for section, keys in _SCHEMA.items():
+        table = raw.get(section, {})
+        if not isinstance(table, dict):
+            raise SceneError(section, table, "a table [" + section + "]")
+        out = {}
+        for key, value in table.items():
+            if key not in keys:
+                raise SceneError(f"{section}.{key}", value, "unknown key; known: " + ", ".join(keys))
+            out[key] = _convert(section, key, value)
+        conv[section] = out
+
+    # load magnitude: its dimension depends on the load kind
+    load_kind = conv["load"].get("kind", Load.kind)
+    if load_kind == "none":
+        conv["load"].pop("magnitude", None)  # no load: a leftover magnitude is ignored
+    elif "magnitude" in conv["load"]:
+        rawmag = raw["load"]["magnitude"]
+        try:
+            conv["load"]["magnitude"] = parse_quantity(rawmag, _LOAD_MAGNITUDE_DIM[load_kind], field="load.magnitude")
+        except UnitError as exc:
+            raise SceneError("load.magnitude", rawmag, str(exc)) from None
+
+    clamped = conv["bc"].get("clamped", list(BC.clamped))
+    if not isinstance(clamped, (list, tuple)) or any(c not in ("left", "right") for c in clamped):
+        raise SceneError("bc.clamped", clamped, "a list of \"left\" and/or \"right\"")
+    conv["bc"]["clamped"] = tuple(clamped)
+
+    cps = []
+    for i, cp in enumerate(conv["outputs"].get("checkpoints", [])):
+        fname = f"outputs.checkpoints[{i}]"
+        if not isinstance(cp, dict) or set(cp) != {"name", "model", "x"}:
+            raise SceneError(fname, cp, "a table {name = \"...\", model = \"dem\"|\"cnem\", x = \"<length>\"}")
+        if cp["model"] not in ("dem", "cnem"):
+            raise SceneError(fname + ".model", cp["model"], "dem or cnem")
+        try:
+            x = parse_quantity(cp["x"], "length", field=fname + ".x")
+        except UnitError as exc:
+            raise SceneError(fname + ".x", cp["x"], str(exc)) from None
+        cps.append(CheckPoint(str(cp["name"]), cp["model"], x))
+    conv["outputs"]["checkpoints"] = tuple(cps)
+
+    scene = Scene(
+        name=str(name), description=str(raw.get("description", "")), model=model, dim=dim,
+        geometry=Geometry(**{**_defaults(Geometry), **conv["geometry"]}),
+        material=Material(**{**_defaults(Material), **conv["material"]}),
+        dem=DEM(**{**_defaults(DEM), **conv["dem"]}),
+        cnem=CNEM(**{**_defaults(CNEM), **conv["cnem"]}),
+        regions=Regions(**{**_defaults(Regions), **conv["regions"]}),
+        coupling=Coupling(**{**_defaults(Coupling), **conv["coupling"]}),
+        load=Load(**{**_defaults(Load), **conv["load"]}),
+        bc=BC(**{**_defaults(BC), **conv["bc"]}),
+        time=Time(**{**_defaults(Time), **conv["time"]}),
+        outputs=Outputs(**{**_defaults(Outputs), **conv["outputs"]}),
+        transport=Transport(**{**_defaults(Transport), **conv["transport"]}),
+        text=text,
+    )
+    _check_consistency(scene)
+    return scene
+
+
+def _check_consistency(s: Scene) -> None:
+    """Cross-field rules (each error names one field)."""
+    L = s.geometry.length
+    r = 2 * s.dem.mean_radius
+    if s.model != "cnem" and r > L / 4:
+        raise SceneError("dem.mean_radius", s.dem.mean_radius, f"at most length/8 = {L / 8:g} m")
+    if s.model != "dem" and s.cnem.h > L / 4:
+        raise SceneError("cnem.h", s.cnem.h, f"at most length/4 = {L / 4:g} m")
+    if s.model == "coupled":
+        b0, b1 = s.bridge
+        if not 0 < b0 < L:
+            raise SceneError("regions.dem_start", b0, f"inside (0, length = {L:g} m)")
+        if b1 >= L:
+            raise SceneError("coupling.L_B", s.coupling.L_B, f"dem_start + L_B below length = {L:g} m")
+        if s.coupling.L_B < 2 * max(r, s.cnem.h):
+            raise SceneError("coupling.L_B", s.coupling.L_B,
+                             f">= 2 max(particle spacing, h_C) = {2 * max(r, s.cnem.h):g} m so both models have dofs in it")
+        if s.coupling.h_B > s.coupling.L_B / 2:
+            raise SceneError("coupling.h_B", s.coupling.h_B, f"<= L_B/2 = {s.coupling.L_B / 2:g} m (two mediator cells at least)")
+        if b0 - 0 < 2 * s.cnem.h:
+            raise SceneError("regions.dem_start", b0, f">= 2 h_C = {2 * s.cnem.h:g} m (a pure CNEM part)")
+        if L - b1 < 2 * r:
+            raise SceneError("coupling.L_B", s.coupling.L_B, "leaves no pure DEM part; make it smaller")
+    if s.load.kind == "packet":
+        if s.load.wavelength is not None and s.load.kh is not None:
+            raise SceneError("load.kh", s.load.kh, "give either load.wavelength or load.kh, not both")
+        if s.load.wavelength is None and s.load.kh is None:
+            raise SceneError("load.wavelength", None, "a packet needs load.wavelength or load.kh")
+    if s.time.dt is not None and s.time.dt > s.time.duration:
+        raise SceneError("time.dt", s.time.dt, f"<= time.duration = {s.time.duration:g} s")
+    for cp in s.outputs.checkpoints:
+        ext = s.dem_extent if cp.model == "dem" else s.cnem_extent
+        if ext is not None and not ext[0] <= cp.x <= ext[1]:
+            raise SceneError(f"outputs.checkpoints.{cp.name}.x", cp.x,
+                             f"inside the {cp.model} extent [{ext[0]:g}, {ext[1]:g}] m")
+
+
+# --------------------------------------------------------------------------- files, overrides
+_SCENE_DIR = "scenes"
+
+
+def builtin_scenes() -> dict[str, str]:
+    """Names of the built-in scenes -> their description line."""
+    out = {}
+    for entry in sorted(resources.files("common.io").joinpath(_SCENE_DIR).iterdir(), key=lambda p: p.name):
+        if entry.name.endswith(".toml"):
+            raw = tomllib.loads(entry.read_text(encoding="utf-8"))
+            out[entry.name[:-5]] = str(raw.get("description", ""))
+    return out
+
+
+def builtin_scene_text(name: str) -> str:
+    """TOML text of a built-in scene."""
+    entry = resources.files("common.io").joinpath(_SCENE_DIR, name + ".toml")
+    if not entry.is_file():
+        raise SceneError("scene", name, "a built-in scene (" + ", ".join(builtin_scenes()) + ") or a .toml file")
+    return entry.read_text(encoding="utf-8")
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """Parse ``section.key=value``; the value is read as a TOML value when it is
+    one (``0.3``, ``"30 mm"``, ``true``, ``[...]``), else as a plain string (``30mm``)."""
+    if "=" not in item:
+        raise SceneError("--set", item, "section.key=value")
+    path, value = item.split("=", 1)
+    keys = path.strip().split(".")
+    if not all(re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", k) for k in keys):
+        raise SceneError("--set", item, "section.key=value with a dotted key path")
+    value = value.strip()
+    try:
+        parsed = tomllib.loads("v = " + value)["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value
+    return keys, parsed
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    """Return a copy of ``raw`` with ``--set`` overrides applied (validated later by build_scene)."""
+    out = copy.deepcopy(raw)
+    for item in overrides:
+        keys, value = parse_override(item)
+        node = out
+        for k in keys[:-1]:
+            nxt = node.setdefault(k, {})
+            if not isinstance(nxt, dict):
+                raise SceneError(".".join(keys), value, f"'{k}' is not a section")
+            node = nxt
+        node[keys[-1]] = value
+    return out
+
+
+def load_scene(name_or_path: str | Path, overrides: list[str] | None = None) -> Scene:
+    """Load a built-in scene by name or a TOML file by path, apply overrides, validate."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise SceneError("scene", str(p), "an existing .toml file or a built-in scene name")
+        text = p.read_text(encoding="utf-8")
+    else:
+        text = builtin_scene_text(str(name_or_path))
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError("scene", str(name_or_path), f"valid TOML ({exc})") from None
+    raw = apply_overrides(raw, overrides or [])
+    resolved = dumps_toml(raw)
+    return build_scene(raw, text=resolved)
+
+
+def loads_scene(text: str) -> Scene:
+    """Build a scene from TOML text (used by the processes on the launcher's resolved scene)."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError("scene", "<text>", f"valid TOML ({exc})") from None
+    return build_scene(raw, text=text)
+
+
+# --------------------------------------------------------------------------- tiny TOML writer
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise SceneError("<scene>", v, "TOML-representable values only")
+
+
+def dumps_toml(raw: dict) -> str:
+    """Write a scene table back as TOML (top-level keys first, then one [section] each)."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in raw.items() if not isinstance(v, dict)]
+    for k, v in raw.items():
+        if isinstance(v, dict):
+            lines.append("")
+            lines.append(f"[{k}]")
+            lines.extend(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
+    return "\n".join(lines) + "\n"

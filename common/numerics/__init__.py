@@ -1,0 +1,1 @@
+"""Numerics shared by the solvers and the interface: weights, natural-neighbour interpolation, nodal integration."""

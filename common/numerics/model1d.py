@@ -1,0 +1,249 @@
+"""A 1D model (particle chain or lumped bar) as a coupling participant.
+
+:class:`Model1D` wraps a :class:`~common.numerics.spring1d.Spring1D` with what
+the participant loop needs: the bridging-zone description, initial conditions
+and loads from the scene, check points, energies per region. The chain
+(``dem_solver.chain1d``) and the bar (``cnem_solver.bar1d``) only differ in
+their node spacing, masses and springs.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.errors import SceneError
+from common.io.scene import Scene
+from common.numerics.spring1d import Spring1D
+from common.numerics.weights import continuum_weight
+
+_TOL = 1e-9  # relative position tolerance for "on the zone boundary"
+
+
+def default_checkpoints(scene: Scene) -> list[tuple[str, str, float]]:
+    """The paper's four check points (name, model, x), placed by the regions of the scene.
+
+    In the pure CNEM part at a third of it; in the bridging zone at its middle (one for each
+    model); in the pure DEM part at a quarter of it from the zone. For reference runs the
+    same x are used (the bridging zone of the coupled scene is where it would be).
+    """
+    L = scene.geometry.length
+    b0, b1 = scene.bridge
+    mid = 0.5 * (b0 + b1)
+    return [("CnemCheckPoint", "cnem", b0 / 3.0), ("OverlapCnemCheckPoint", "cnem", mid),
+            ("OverlapDemCheckPoint", "dem", mid), ("DemCheckPoint", "dem", b1 + 0.25 * (L - b1))]
+
+
+def packet_parameters(scene: Scene) -> tuple[float, float, float, float]:
+    """(k, x0, width, amplitude) of the scene's wave packet (SI)."""
+    ld = scene.load
+    k = 2 * math.pi / ld.wavelength if ld.wavelength is not None else ld.kh / scene.cnem.h
+    b1 = scene.bridge[1]
+    L = scene.geometry.length
+    x0 = ld.center if ld.center is not None else b1 + 0.6 * (L - b1)
+    width = ld.width if ld.width is not None else 2 * math.pi / k
+    return k, x0, width, ld.magnitude
+
+
+def chain_dispersion(k: float, spacing: float, c: float) -> tuple[float, float]:
+    """(omega, group velocity) of a lumped 1D chain of spacing ``spacing``, bar speed c (paper eqs. 7, 14)."""
+    omega = 2 * c / spacing * abs(math.sin(k * spacing / 2))
+    vg = c * math.cos(k * spacing / 2)
+    return omega, vg
+
+
+@dataclass
+class Model1D:
+    """One 1D participant. ``sys`` is the integrated system; arrays are per node unless noted."""
+
+    role: str
+    scene: Scene
+    sys: Spring1D
+    spacing: float  # m
+    bridge_dofs: np.ndarray  # int, nodes whose interpolation support meets the bridging zone
+    node_overlap: np.ndarray  # bool, node inside the bridging zone
+    spring_overlap: np.ndarray  # bool (n-1,), spring midpoint inside the zone
+    checkpoints: list[tuple[str, int, float]]  # (name, node index, x)
+    free_end: int | None
+
+    # ---------------------------------------------------------------- engine protocol
+    @property
+    def n_dofs(self) -> int:
+        return self.sys.x.size
+
+    def critical_dt(self) -> float:
+        return self.sys.critical_dt()
+
+    def bridge_description(self) -> dict:
+        """What the interface needs once: dof ids, positions (nb, 1) m, weighted masses (nb,) kg,
+        the zone [b0, b1] m, and the critical time step s."""
+        d = self.bridge_dofs
+        return {"ids": d.astype(np.int64), "positions": self.sys.x[d].reshape(-1, 1).copy(),
+                "masses": self.sys.mass[d].copy(), "dt_crit": self.critical_dt(),
+                "spacing": self.spacing}
+
+    def energy_scale(self) -> float:
+        """A scale of the energy this model can hold, J (for blow-up detection): the initial
+        kinetic + elastic energy plus, for a step load, F^2 L / (E A) (twice the static work)."""
+        s = self.sys
+        e0 = float(s.kinetic_per_node().sum() + s.internal_per_spring().sum())
+        ld, sc = self.scene.load, self.scene
+        if ld.kind == "step":
+            e0 += ld.magnitude**2 * sc.geometry.length / (sc.material.E * sc.geometry.area)
+        return e0
+
+    def start(self, dt: float) -> None:
+        self.sys.start(dt)
+
+    def predict(self) -> np.ndarray:
+        """Predicted velocities v* on the bridge dofs (nb, 1), m/s."""
+        return self.sys.predict()[self.bridge_dofs].reshape(-1, 1)
+
+    def correct(self, g: np.ndarray | None) -> None:
+        """Apply the coupling acceleration g (nb, 1) m/s^2 (None: uncoupled step)."""
+        if g is None:
+            self.sys.correct(None, None)
+        else:
+            self.sys.correct(self.bridge_dofs, np.asarray(g, dtype=float).reshape(-1))
+
+    # ---------------------------------------------------------------- diagnostics
+    def sample(self) -> dict:
+        """Energies (J), check-point velocity/displacement, free-end displacement."""
+        s = self.sys
+        ke = s.kinetic_per_node()
+        ie = s.internal_per_spring()
+        idx = np.array([c[1] for c in self.checkpoints], dtype=int)
+        out = {
+            "time": s.t, "step": s.step,
+            "energy/kinetic": float(ke.sum()), "energy/internal": float(ie.sum()),
+            "energy/external_work": s.external_work,
+            "energy/pure": float(ke[~self.node_overlap].sum() + ie[~self.spring_overlap].sum()),
+            "energy/overlap": float(ke[self.node_overlap].sum() + ie[self.spring_overlap].sum()),
+            "checkpoints/velocity": s.v[idx].copy(), "checkpoints/displacement": s.u[idx].copy(),
+        }
+        if self.free_end is not None:
+            out["free_end/displacement"] = float(s.u[self.free_end])
+        return out
+
+    def field_positions(self) -> np.ndarray:
+        """Reference positions of the field snapshot values, (n,) m."""
+        return self.sys.x
+
+    def fields(self) -> dict:
+        """Nodal fields for snapshots: u (n,) m, v (n,) m/s."""
+        return {"fields/time": self.sys.t, "fields/u": self.sys.u.copy(), "fields/v": self.sys.v.copy()}
+
+
+def build_model1d(scene: Scene, role: str, extent: tuple[float, float], n_cells: int,
+                  lumped_end_masses: bool, force_weighting: str) -> Model1D:
+    """Assemble a 1D participant over ``extent`` with ``n_cells`` equal springs.
+
+    Masses: rho A h per node (half at the two ends when ``lumped_end_masses``,
+    as the lumped linear bar; the chain gives every particle a full mass).
+    Weights (coupled model only): continuum weight alpha for the CNEM, 1 - alpha
+    for the DEM, at the node for masses and loads and at the spring midpoint for
+    springs (``bond``: action = reaction, energy conserving), or at the node for
+    the total spring force of that node (``particle``: paper eq. 69 as written,
+    applied alike in both models; it breaks action = reaction where the weight
+    changes between neighbours).
+    """
+    x0, x1 = extent
+    mat, geo = scene.material, scene.geometry
+    A = geo.area
+    n = n_cells + 1
+    x = np.linspace(x0, x1, n)
+    h = (x1 - x0) / n_cells
+    mass = np.full(n, mat.rho * A * h)
+    if lumped_end_masses:
+        mass[[0, -1]] *= 0.5
+    k = np.full(n - 1, mat.E * A / h)
+    xm = 0.5 * (x[1:] + x[:-1])
+
+    coupled = scene.model == "coupled"
+    if coupled:
+        b0, b1 = scene.bridge
+        cp = scene.coupling
+        tol = _TOL * geo.length
+
+        def weight(pos):
+            s = (pos - b0) / (b1 - b0)
+            s = np.where(np.abs(pos - b0) < tol, 0.0, np.where(np.abs(pos - b1) < tol, 1.0, s))
+            a = continuum_weight(s, cp.weight, cp.eps, cp.alpha)
+            return a if role == "cnem" else 1.0 - a
+
+        w_node, w_spring = weight(x), weight(xm)
+        node_overlap = (x >= b0 - tol) & (x <= b1 + tol)
+        spring_overlap = (xm >= b0 - tol) & (xm <= b1 + tol)
+        # dofs whose hat-function support (x_{i-1}, x_{i+1}) meets the open zone (b0, b1)
+        left = np.concatenate([[x[0]], x[:-1]])
+        right = np.concatenate([x[1:], [x[-1]]])
+        bridge = np.flatnonzero((right > b0 + tol) & (left < b1 - tol))
+    else:
+        w_node, w_spring = np.ones(n), np.ones(n - 1)
+        node_overlap = np.zeros(n, bool)
+        spring_overlap = np.zeros(n - 1, bool)
+        bridge = np.zeros(0, dtype=int)
+
+    particle_form = coupled and force_weighting == "particle"
+    k_energy = k * w_spring
+    k_spring = k if particle_form else k_energy
+    node_force_weight = w_node.copy() if particle_form else None
+    wmass = mass * w_node
+
+    fixed = np.zeros(n, bool)
+    L = geo.length
+    for end in scene.bc.clamped:
+        target = 0.0 if end == "left" else L
+        if abs(x[0] - target) < _TOL * L:
+            fixed[0] = True
+        if abs(x[-1] - target) < _TOL * L:
+            fixed[-1] = True
+    if np.any(fixed[bridge]):
+        raise SceneError("bc.clamped", list(scene.bc.clamped), "a clamped end cannot lie in the bridging zone")
+
+    u = np.zeros(n)
+    v = np.zeros(n)
+    load = None
+    free_end = n - 1 if abs(x[-1] - L) < _TOL * L else None
+    ld = scene.load
+    if ld.kind == "packet":
+        kw, xc, width, amp = packet_parameters(scene)
+        omega, vg = chain_dispersion(kw, h, mat.bar_speed)
+        d = ld.direction
+        env = amp * np.exp(-(((x - xc) / width) ** 2))
+        denv = env * (-2.0 * (x - xc) / width**2)
+        u = env * np.cos(kw * (x - xc))
+        v = -d * vg * denv * np.cos(kw * (x - xc)) + d * omega * env * np.sin(kw * (x - xc))
+        if coupled:
+            # the packet must start in one pure part: a packet straddling the zone starts unbalanced
+            inside = node_overlap & (np.abs(u) > 1e-6 * amp)
+            if np.any(inside):
+                raise SceneError("load.center", xc, "a packet (2.5 widths each side) clear of the bridging zone")
+            u = np.where(node_overlap, 0.0, u)
+            v = np.where(node_overlap, 0.0, v)
+    elif ld.kind == "velocity":
+        v = np.full(n, ld.magnitude)
+    elif ld.kind == "step" and free_end is not None:
+        f_end, rise = ld.magnitude * w_node[free_end], ld.rise_time
+
+        def load(t, f_end=f_end, rise=rise, n=n, i=free_end):
+            f = np.zeros(n)
+            f[i] = f_end * (1.0 if rise <= 0 else min(t / rise, 1.0))
+            return f
+    u[fixed] = 0.0
+    v[fixed] = 0.0
+
+    sysm = Spring1D(x=x, mass=wmass, k_spring=k_spring, k_energy=k_energy, node_force_weight=node_force_weight,
+                    fixed=fixed, u=u, v=v, load=load)
+
+    cps = []
+    specified = [(c.name, c.model, c.x) for c in scene.outputs.checkpoints] or default_checkpoints(scene)
+    for name, model, xc in specified:
+        if coupled and model != role:
+            continue
+        if not x0 - _TOL * L <= xc <= x1 + _TOL * L:
+            continue
+        cps.append((name, int(np.argmin(np.abs(x - xc))), float(xc)))
+    return Model1D(role=role, scene=scene, sys=sysm, spacing=h, bridge_dofs=bridge,
+                   node_overlap=node_overlap, spring_overlap=spring_overlap, checkpoints=cps, free_end=free_end)

@@ -1,0 +1,190 @@
+"""The participant loop every solver process runs (initialise, loop {predict, send, receive, correct, record}, finalise).
+
+A solver is a pure library satisfying :class:`Engine`; this module adds the
+messaging (through :mod:`common.transport.session`) and the results file.
+With no interface (a full-DEM or full-CNEM reference scene) the same loop
+runs uncoupled and the solver leads: it picks dt and publishes progress.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from common.errors import SolverError, TransportTimeout
+from common.numerics.timestep import choose_dt, n_steps_for
+from common.io.results import ResultFile
+from common.io.scene import Scene
+from common.transport import protocol as P
+from common.transport.session import Transport
+
+log = logging.getLogger(__name__)
+
+PROGRESS_PERIOD = 0.25  # s between progress messages
+HELLO_PERIOD = 0.5  # s between repeated hellos until the interface answers
+BLOWUP_FACTOR = 1e3  # energy above this times the reference energy is a blow-up
+
+
+class Engine(Protocol):
+    """What a solver offers the participant loop (the built-in engines and external adapters)."""
+
+    role: str
+    checkpoints: list  # (name, index, x)
+
+    @property
+    def n_dofs(self) -> int: ...
+
+    def critical_dt(self) -> float: ...
+
+    def energy_scale(self) -> float: ...
+
+    def bridge_description(self) -> dict: ...
+
+    def start(self, dt: float) -> None: ...
+
+    def predict(self) -> np.ndarray: ...
+
+    def correct(self, g: np.ndarray | None) -> None: ...
+
+    def sample(self) -> dict: ...
+
+    def fields(self) -> dict: ...
+
+    def field_positions(self) -> np.ndarray: ...
+
+
+class Recorder:
+    """Writes an engine's samples to its results file at the scene's intervals, and watches for blow-up."""
+
+    def __init__(self, path: Path, engine: Engine, scene: Scene, run_id: str, dt: float, n_steps: int, extra: dict,
+                 energy_scale: float = 0.0):
+        self.engine, self.scene = engine, scene
+        self.n_steps = n_steps
+        self.interval = scene.outputs.interval
+        self.field_interval = scene.outputs.field_interval
+        attrs = {"role": engine.role, "run_id": run_id, "dt": dt, "n_steps": n_steps, "model": scene.model,
+                 "dim": scene.dim, "scene": scene.text, **extra}
+        self.file = ResultFile(path, engine.role, attrs)
+        first = engine.sample()
+        names = [c[0] for c in engine.checkpoints]
+        self.file.static("checkpoints/names", names)
+        self.file.static("checkpoints/position", np.array([c[2] for c in engine.checkpoints], dtype=float))
+        for key, value in first.items():
+            self.file.series(key, np.shape(value), "i8" if key == "step" else "f8")
+        fields = engine.fields()
+        self.file.static("fields/x", np.asarray(engine.field_positions(), dtype=float))
+        for key, value in fields.items():
+            self.file.series(key, np.shape(value))
+        self.file.start()
+        # the coupled run's energy scale (from setup) covers energy that reaches this model through the coupling
+        self.e_ref = max(energy_scale, engine.energy_scale(), 1e-300)
+        self._write(first, fields)
+
+    def _write(self, sample: dict, fields: dict | None) -> None:
+        for k, v in sample.items():
+            self.file.append(k, v)
+        if fields is not None:
+            for k, v in fields.items():
+                self.file.append(k, v)
+
+    def record(self, n: int) -> None:
+        """Record step n where the intervals say so; raise SolverError on NaN or energy growth."""
+        last = n == self.n_steps
+        if n % self.interval and not last:
+            return
+        s = self.engine.sample()
+        e = s["energy/kinetic"] + s["energy/internal"]
+        ref = max(self.e_ref, abs(s["energy/external_work"]))
+        if not math.isfinite(e) or e > BLOWUP_FACTOR * ref:
+            self.file.flush()
+            raise SolverError(f"{self.engine.role}: blow-up detected at step {n} (t = {s['time']:.4g} s): "
+                              f"energy {e:.4g} J against {ref:.4g} J at most expected; the time step is unstable")
+        self._write(s, self.engine.fields() if (n % self.field_interval == 0 or last) else None)
+
+    def close(self, status: str, **attrs) -> None:
+        self.file.close({"status": status, **attrs})
+
+
+def run_solver(engine: Engine, scene: Scene, run_id: str, out_dir: Path, *, listen=(), connect=()) -> None:
+    """Run one solver process to the end of the scene (coupled: with the interface; else alone)."""
+    coupled = scene.model == "coupled"
+    role = engine.role
+    t_wall = time.perf_counter()
+    recorder = None
+    with Transport(run_id, role, listen=listen, connect=connect, timeout=scene.transport.timeout) as tr:
+        try:
+            if coupled:
+                dt, n_steps, bridge_ids, energy_scale = _handshake(tr, engine, scene, run_id)
+            else:
+                dt = choose_dt(scene, engine.critical_dt())
+                n_steps = n_steps_for(scene, dt)
+                energy_scale = 0.0
+            engine.start(dt)
+            log.info("%s: %d dofs, dt = %.4g s, %d steps%s", role, engine.n_dofs, dt, n_steps,
+                     "" if not coupled else f", {len(bridge_ids)} bridge dofs")
+            recorder = Recorder(out_dir / f"{role}.h5", engine, scene, run_id, dt, n_steps, {}, energy_scale)
+            nb = engine.bridge_description()["ids"].size if coupled else 0
+            last_progress = 0.0
+            for n in range(1, n_steps + 1):
+                v = engine.predict()
+                if coupled:
+                    tr.publish(P.to_interface(role), P.step(n, v))
+                    msg = P.expect(tr.recv(P.to_solver(role)), ("corr",), "interface")
+                    g = P.check_vector(msg, "g", n, (nb, v.shape[1]), "interface")
+                    engine.correct(g)
+                else:
+                    engine.correct(None)
+                    now = time.perf_counter()
+                    if now - last_progress > PROGRESS_PERIOD or n == n_steps:
+                        tr.publish(P.PROGRESS, P.progress(role, n, n_steps, n * dt))
+                        last_progress = now
+                recorder.record(n)
+            if coupled:
+                P.expect(tr.recv(P.to_solver(role)), ("stop",), "interface")
+            recorder.close("ok", wall_time_s=time.perf_counter() - t_wall)
+        except BaseException as exc:
+            if coupled:
+                try:
+                    tr.publish(P.to_interface(role), P.error(f"{type(exc).__name__}: {exc}"))
+                except Exception:  # the link may be gone already
+                    pass
+            if recorder is not None:
+                recorder.close("error", error=f"{type(exc).__name__}: {exc}",
+                               wall_time_s=time.perf_counter() - t_wall)
+            raise
+
+
+def _handshake(tr: Transport, engine: Engine, scene: Scene, run_id: str) -> tuple[float, int, np.ndarray, float]:
+    """Send hello until the interface answers with setup; return (dt, n_steps, bridge ids, energy scale)."""
+    role = engine.role
+    tr.subscribe(P.to_solver(role))
+    tr.watch(["interface"])
+    bridge = engine.bridge_description()
+    hello = P.hello(role, run_id, bridge, engine.n_dofs, scene.dim, engine.energy_scale())
+    deadline = time.monotonic() + scene.transport.handshake_timeout
+    while True:
+        tr.publish(P.to_interface(role), hello)
+        msg = tr.poll(P.to_solver(role))
+        wait_until = time.monotonic() + HELLO_PERIOD
+        while msg is None and time.monotonic() < wait_until:
+            tr.check()
+            time.sleep(0.01)
+            msg = tr.poll(P.to_solver(role))
+        if msg is not None:
+            msg = P.expect(msg, ("setup",), "interface")
+            return (float(msg["dt"]), int(msg["n_steps"]), bridge["ids"],
+                    float(msg.get("info", {}).get("energy_scale", 0.0)))
+        if time.monotonic() > deadline:
+            raise TransportTimeout(P.to_solver(role), scene.transport.handshake_timeout, "interface (setup)")
+
+
+class ParticipantArgs:
+    """What the CLI hands a participant entry point: the resolved scene and where to talk and write."""
+
+    def __init__(self, scene: Scene, run_id: str, out_dir: Path, listen=(), connect=()):
+        self.scene, self.run_id, self.out_dir = scene, run_id, Path(out_dir)
+        self.listen, self.connect = list(listen), list(connect)

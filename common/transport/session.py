@@ -1,0 +1,596 @@
+"""Zenoh session of one participant of one coupling run.
+
+This is the ONLY module of bdcouple that imports :mod:`zenoh`; everything
+else talks to the other processes through :class:`Transport`.
+
+Key space of a run (``run_id`` and ``role`` are single key chunks)::
+
+    bdcouple/<run_id>/<topic>           messages (msgpack, see codec.py)
+    bdcouple/<run_id>/alive/<role>      liveliness token of each participant
+
+Zenoh configuration (see :func:`_zenoh_config`) and why:
+
+* ``mode: peer`` with exactly the given ``listen`` / ``connect`` endpoints,
+  multicast scouting OFF (no traffic outside the configured endpoints, no
+  cross-talk between runs on one host), gossip ON so that two peers which
+  both connect to a third one learn about each other and connect directly
+  (peer-to-peer routing needs the full mesh).
+* ``connect.exit_on_failure: false``, ``connect.timeout_ms: -1`` and a fast
+  ``connect.retry`` (50 ms doubling up to 500 ms): the processes start in any
+  order.  With exit_on_failure false, zenoh 1.10 returns from ``open()``
+  without the peer (after its 0.5 s scouting delay) and keeps dialing in the
+  background (checked: a listener started 4 s later is joined within 0.25 s,
+  with timeout_ms 2000 as well as -1).  ``exit_on_failure: true`` would
+  instead block ``open()`` until connected and fail after timeout_ms, which
+  forbids creating the connecting side first in one thread.  The ``timeout``
+  of the Transport is therefore enforced where it is observable:
+  :meth:`Transport.wait_for` raises TransportTimeout naming the roles that
+  never appeared.
+* ``listen.exit_on_failure: true``, ``listen.timeout_ms: 0``: a port that
+  cannot be bound is a configuration error, reported at once.
+* ``transport.link.tx.lease: 3000`` ms (default 10000), ``keep_alive: 4``.
+  Measured with zenoh 1.10.2 on loopback: a SIGKILLed peer is detected in
+  ~3 ms whatever the lease, because the kernel closes its TCP socket and the
+  liveliness DELETE follows at once.  The lease only matters for a peer that
+  is alive but silent (SIGSTOPped, swapped out, unplugged host): there
+  detection took 9.5 s with the default 10 s lease and 2.5 s with 3 s.  The
+  lease is the one each side *announces*, so every participant must use the
+  same setting (they all go through this module).  3 s keeps a large
+  margin over scheduler hiccups: keep-alives are sent by zenoh's Rust
+  threads, not by Python, so a solver holding the GIL does not starve them.
+* shared memory left at its default (enabled, used for messages > 3 kB
+  between processes of one host): measured neutral at 8-80 kB and 1.5x
+  faster at 800 kB (median RTT 0.87-0.97 ms vs 1.3-1.7 ms).
+* publishers: RELIABLE + CongestionControl.BLOCK, so nothing is ever
+  dropped; the receiving side never applies back-pressure because its
+  FifoChannel is effectively unbounded (see _FIFO_CAPACITY).
+
+Receive mechanism.  Ping-pong between two processes on this 2-core VM,
+8192-byte payload, raw bytes without the codec.  The VM's speed drifts by
+2-3x from minute to minute, so separate runs cannot be compared; the
+mechanisms were therefore measured *paired*: one process pair, one
+subscriber per mechanism, blocks of 50 round trips per mechanism in turn,
+2000 round trips each, 7 repetitions (median RTT per repetition)::
+
+    FifoChannel, blocking Handler.recv()        81 112 171 220 226 231 241 us
+    Callback(indirect=False) -> SimpleQueue    112 152 218 241 252 256 277 us
+    Callback(indirect=True)  -> SimpleQueue     89 134 228 228 250 259 302 us
+    FifoChannel, try_recv + 100 us sleeps      390 391 389 406 412 413 424 us
+
+Unpaired runs also showed that spinning (200 us on try_recv / get_nowait
+before blocking) is always *slower* (+100-200 us): with 2 cores the spinning
+receiver steals the CPU the zenoh threads of both processes need.  Raw TCP
+sockets doing the same ping-pong: 83-158 us.
+
+The blocking ``Handler.recv()`` of a FifoChannel wins every paired run
+(10-40 us ahead of the callbacks: the zenoh thread hands the sample over
+without taking the GIL) and sleeps in the kernel, but it has no timeout.
+:class:`Transport` therefore blocks in it and gets woken by an empty sample
+it puts to itself (``Locality.SESSION_LOCAL``) from a small "waker" thread
+when the recv deadline passes or a watched participant dies; a real message
+is never empty (a msgpack map is >= 1 byte).
+
+End to end with codec and this class (:mod:`common.transport.bench`,
+1000 float64 = 8 kB each way): see the report in bench.py's docstring.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import zenoh
+
+from common.errors import ParticipantDied, TransportError, TransportTimeout
+from common.transport import codec
+
+__all__ = ["Transport", "free_tcp_port", "local_endpoint", "KEY_PREFIX"]
+
+log = logging.getLogger(__name__)
+
+#: First chunk of every key bdcouple uses.
+KEY_PREFIX = "bdcouple"
+
+# Capacity of each subscriber's FifoChannel.  Nothing is preallocated (checked:
+# +128 kB RSS for 2**30), so this is "unbounded" in practice; a bounded queue
+# would block zenoh's receive thread when full and could deadlock two
+# participants that both publish with CongestionControl.BLOCK.
+_FIFO_CAPACITY = 1 << 30
+
+# Period of the waker thread: deadlines of blocked recv() calls are checked
+# this often, so a timeout fires at most ~0.1 s late.  recv() calls with a
+# shorter timeout notify the waker so those stay accurate too.
+_TICK = 0.1
+
+# Longest single Condition wait of wait_for() before it re-checks its state.
+_WAIT_SLICE = 0.25
+
+# Connect retry schedule (ms): first retry after 50 ms, doubling up to 500 ms,
+# so a peer that comes up late is joined at most ~0.5 s after it listens;
+# failed dials on loopback cost microseconds (immediate RST).
+_RETRY_INIT_MS = 50
+_RETRY_MAX_MS = 500
+
+# Link lease (ms) and keep-alives per lease; see the module docstring.
+_LEASE_MS = 3000
+_KEEP_ALIVE = 4
+
+# Characters that must not appear in run ids / roles / topics: zenoh wildcards
+# and reserved characters (a '/' is allowed in topics only).
+_FORBIDDEN = frozenset("*$?#@ \t\n")
+
+
+def free_tcp_port() -> int:
+    """Return a TCP port that was free on 127.0.0.1 a moment ago.
+
+    Binds port 0 and closes the socket, so another process could grab the
+    port before it is used; good enough for tests and local runs.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def local_endpoint(port: int) -> str:
+    """Zenoh endpoint string of a TCP port on the loopback interface."""
+    return f"tcp/127.0.0.1:{int(port)}"
+
+
+def _check_name(what: str, value: str, allow_slash: bool) -> None:
+    """Raise TransportError unless ``value`` is usable inside a key expression.
+
+    Run ids and roles are single key chunks (no '/'); topics may have several
+    chunks ("step/x") but no empty one.  Wildcards and zenoh's reserved
+    characters are refused so a name can never match another run's keys.
+    """
+    if not isinstance(value, str) or not value:
+        raise TransportError(f"{what} must be a non-empty str, got {value!r}")
+    bad = sorted(_FORBIDDEN.intersection(value))
+    if not allow_slash and "/" in value:
+        bad.append("/")
+    if bad or "" in value.split("/"):
+        raise TransportError(
+            f"{what} {value!r} is not a valid key part: "
+            + (f"forbidden characters {''.join(bad)!r}" if bad else "empty chunk between '/'")
+        )
+
+
+def _zenoh_config(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config:
+    """Build the zenoh Config of a participant (reasons in the module docstring)."""
+    conf: dict[str, Any] = {
+        "mode": "peer",
+        "listen": {
+            "endpoints": list(listen),
+            "timeout_ms": 0,
+            "exit_on_failure": True,
+        },
+        "connect": {
+            "endpoints": list(connect),
+            "timeout_ms": -1,
+            "exit_on_failure": False,
+            "retry": {
+                "period_init_ms": _RETRY_INIT_MS,
+                "period_max_ms": _RETRY_MAX_MS,
+                "period_increase_factor": 2,
+            },
+        },
+        "scouting": {
+            "multicast": {"enabled": False},
+            "gossip": {"enabled": True},
+        },
+        "transport": {
+            "link": {"tx": {"lease": _LEASE_MS, "keep_alive": _KEEP_ALIVE}},
+        },
+    }
+    try:
+        return zenoh.Config.from_json5(json.dumps(conf))
+    except zenoh.ZError as exc:
+        raise TransportError(
+            f"invalid zenoh configuration (listen={list(listen)}, connect={list(connect)}): {exc}"
+        ) from None
+
+
+def _callback(fn: Any) -> Any:
+    """Wrap ``fn`` as a zenoh callback run directly on the zenoh receive thread.
+
+    ``indirect=False`` is marked unstable in zenoh-python; if a future version
+    drops the keyword, fall back to the default (a helper Python thread).
+    Only used for liveliness changes, which are rare.
+    """
+    try:
+        return zenoh.handlers.Callback(fn, indirect=False)
+    except TypeError:  # pragma: no cover - depends on the zenoh version
+        return zenoh.handlers.Callback(fn)
+
+
+class Transport:
+    """Messaging endpoint of one participant (``role``) of one run (``run_id``).
+
+    Opens a zenoh peer session on exactly the given endpoints, declares the
+    liveliness token ``bdcouple/<run_id>/alive/<role>`` and tracks the tokens
+    of all participants of the run.  Messages are dicts (see
+    :mod:`common.transport.codec`) published on ``bdcouple/<run_id>/<topic>``.
+
+    Pub/sub has no history: a message published before the receiver's
+    subscriber is known to the sender is lost.  Declare every topic a
+    participant will receive *before* the others can see it, i.e. pass them
+    as ``subscribe=`` to the constructor (subscribed before the token is
+    declared, so a peer that has seen the token also knows the subscribers:
+    declarations travel in order on the link) and make senders call
+    :meth:`wait_for` before their first :meth:`publish`.  Subscribing after
+    construction works but is only safe if the protocol guarantees nobody
+    sends on that topic yet (measured: subscribing right after the token
+    lost the first message in 8 of 15 trials).
+
+    Threads: publish() may be called from any thread; each topic must have a
+    single reader (recv/poll).  Callbacks on zenoh threads only update sets
+    under ``self._lock``.
+    """
+
+    def __init__(
+        self,
+        run_id: str,
+        role: str,
+        *,
+        listen: Sequence[str] = (),
+        connect: Sequence[str] = (),
+        timeout: float = 30.0,
+        subscribe: Sequence[str] = (),
+    ) -> None:
+        """Open the session; ``timeout`` is the default of recv() and wait_for().
+
+        ``subscribe`` lists topics subscribed before the liveliness token is
+        declared (see the class docstring).  Raises TransportError if the
+        names are not valid key chunks, no endpoint is given, or zenoh cannot
+        open (e.g. the listen port is in use).
+        """
+        _check_name("run_id", run_id, allow_slash=False)
+        _check_name("role", role, allow_slash=False)
+        if isinstance(listen, str) or isinstance(connect, str) or isinstance(subscribe, str):
+            raise TransportError("listen / connect / subscribe must be sequences of str, not a str")
+        if not listen and not connect:
+            raise TransportError("a Transport needs at least one listen or connect endpoint")
+        if not timeout > 0:
+            raise TransportError(f"timeout must be > 0 s, got {timeout!r}")
+        self.run_id = run_id
+        self.role = role
+        self.timeout = float(timeout)
+        self.listen = tuple(listen)
+        self.connect = tuple(connect)
+
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)  # liveliness changed
+        self._subs: dict[str, Any] = {}       # topic -> Subscriber[Handler[Sample]]
+        self._pubs: dict[str, Any] = {}       # topic -> Publisher
+        self._deadlines: dict[str, float] = {}  # topic -> deadline of its blocked recv()
+        self._present: set[str] = set()  # tokens alive now
+        self._seen: set[str] = set()     # tokens ever seen alive
+        self._lost: set[str] = set()     # seen, then gone (sticky)
+        self._watched: set[str] = set()
+        self._closed = False
+        self._token: Any = None
+        self._live_sub: Any = None
+        self._wake_all = False           # set by a death: wake every blocked recv()
+        self._waker_cv = threading.Condition(threading.Lock())
+        self._waker: threading.Thread | None = None
+
+        config = _zenoh_config(self.listen, self.connect)
+        try:
+            self._session = zenoh.open(config)
+        except zenoh.ZError as exc:
+            raise TransportError(
+                f"cannot open zenoh session for role '{role}' of run '{run_id}' "
+                f"(listen={list(self.listen)}, connect={list(self.connect)}): {exc}"
+            ) from None
+        try:
+            self._live_sub = self._session.liveliness().declare_subscriber(
+                self.key("alive/*"), _callback(self._on_liveliness), history=True
+            )
+            for topic in subscribe:
+                self.subscribe(topic)
+            self._token = self._session.liveliness().declare_token(self.key(f"alive/{role}"))
+            self._waker = threading.Thread(
+                target=self._waker_loop, name=f"bdcouple-waker-{run_id}-{role}", daemon=True
+            )
+            self._waker.start()
+        except BaseException:
+            self.close()
+            raise
+        log.debug(
+            "transport %s/%s open: zid=%s listen=%s connect=%s",
+            run_id, role, self._session.zid(), list(self.listen), list(self.connect),
+        )
+
+    # ------------------------------------------------------------------ keys
+    def key(self, topic: str) -> str:
+        """Full key expression of ``topic`` in this run: ``bdcouple/<run_id>/<topic>``."""
+        return f"{KEY_PREFIX}/{self.run_id}/{topic}"
+
+    def _ensure_open(self) -> None:
+        if self._closed:
+            raise TransportError(f"transport {self.run_id}/{self.role} is closed")
+
+    # ------------------------------------------------------ background parts
+    def _on_liveliness(self, sample: Any) -> None:
+        """Liveliness callback (zenoh thread): track PUT/DELETE of the run's tokens."""
+        role = str(sample.key_expr).rsplit("/", 1)[-1]
+        put = sample.kind == zenoh.SampleKind.PUT
+        died = False
+        with self._changed:
+            if put:
+                self._present.add(role)
+                self._seen.add(role)
+            else:
+                self._present.discard(role)
+                if role in self._seen:
+                    self._lost.add(role)
+                    died = role in self._watched
+            self._changed.notify_all()
+        if not put:
+            (log.warning if died else log.debug)(
+                "run %s: liveliness token of '%s' lost", self.run_id, role
+            )
+        if died:
+            # _lost is updated above *before* this flag, so a recv() that
+            # registered its deadline and then passed check() is woken here.
+            with self._waker_cv:
+                self._wake_all = True
+                self._waker_cv.notify()
+
+    def _wake(self, topic: str) -> None:
+        """Put an empty sample to our own subscriber of ``topic`` (wakes Handler.recv())."""
+        try:
+            self._session.put(self.key(topic), b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        except Exception as exc:  # session closing: the reader is woken by undeclare
+            log.debug("wake of '%s' failed: %s", topic, exc)
+
+    def _waker_loop(self) -> None:
+        """Wake blocked recv() calls whose deadline passed, or all after a death.
+
+        Re-sends every tick while a deadline stays expired, so a lost wake-up
+        cannot leave a reader stuck; extra empty samples are skipped by readers.
+        """
+        while not self._closed:
+            with self._waker_cv:
+                if not self._wake_all:
+                    self._waker_cv.wait(self._next_wait())
+                wake_all, self._wake_all = self._wake_all, False
+            if self._closed:
+                return
+            now = time.monotonic()
+            for topic, deadline in list(self._deadlines.items()):
+                if wake_all or deadline <= now:
+                    self._wake(topic)
+
+    def _next_wait(self) -> float:
+        """Seconds until the earliest future deadline, capped to one tick.
+
+        Deadlines already past are re-woken once per tick, not in a loop.
+        """
+        now = time.monotonic()
+        ahead = [d - now for d in list(self._deadlines.values()) if d > now]
+        return min([_TICK, *ahead])
+
+    # ---------------------------------------------------------------- topics
+    def subscribe(self, topic: str) -> None:
+        """Queue every message published on ``topic`` from now on (unbounded FIFO, in order).
+
+        Idempotent.  Must happen before the messages are sent; see the class
+        docstring for how to avoid losing the first ones.
+        """
+        self._ensure_open()
+        _check_name("topic", topic, allow_slash=True)
+        with self._lock:
+            if topic in self._subs:
+                return
+        try:
+            sub = self._session.declare_subscriber(
+                self.key(topic), zenoh.handlers.FifoChannel(_FIFO_CAPACITY)
+            )
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot subscribe to '{self.key(topic)}': {exc}") from None
+        with self._lock:
+            first = self._subs.setdefault(topic, sub)
+        if first is not sub:  # lost a race with another thread: keep the first
+            sub.undeclare()
+
+    def publish(self, topic: str, msg: dict) -> None:
+        """Encode ``msg`` and put it on ``topic`` (reliable, blocking on congestion).
+
+        The Publisher of each topic is declared on first use and cached.
+        Raises CodecError for an unencodable message, TransportError if the
+        transport is closed or zenoh refuses the put.
+        """
+        self._ensure_open()
+        data = codec.encode(msg)
+        pub = self._pubs.get(topic)
+        if pub is None:
+            pub = self._declare_publisher(topic)
+        try:
+            pub.put(data)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot publish on '{self.key(topic)}': {exc}") from None
+
+    def _declare_publisher(self, topic: str) -> Any:
+        _check_name("topic", topic, allow_slash=True)
+        try:
+            pub = self._session.declare_publisher(
+                self.key(topic),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot declare publisher on '{self.key(topic)}': {exc}") from None
+        with self._lock:
+            first = self._pubs.setdefault(topic, pub)
+        if first is not pub:  # lost a race with another thread: keep the first
+            pub.undeclare()
+        return first
+
+    def _handler(self, topic: str) -> Any:
+        sub = self._subs.get(topic)
+        if sub is None:
+            raise TransportError(f"topic '{topic}' is not subscribed; call subscribe('{topic}') first")
+        return sub.handler
+
+    def recv(self, topic: str, timeout: float | None = None) -> dict:
+        """Return the next message of a subscribed ``topic``, waiting up to ``timeout`` s.
+
+        ``timeout`` defaults to ``self.timeout``.  Messages already received
+        are returned even if their sender has died since (a final message
+        before exit is not lost); when none is queued and a watched
+        participant's token is gone, ParticipantDied is raised - at once if
+        the loss happens while waiting (the waiter is woken when the DELETE
+        arrives).  Raises TransportTimeout(topic, timeout) if nothing
+        arrives in time (at most ~0.1 s late), TransportError if the
+        transport is closed meanwhile.
+        """
+        self._ensure_open()
+        handler = self._handler(topic)
+        # Fast path: a message is already queued.
+        sample = handler.try_recv()
+        while sample is not None:
+            data = sample.payload.to_bytes()
+            if data:
+                return codec.decode(data)
+            sample = handler.try_recv()  # skip stale wake-ups
+
+        wait = self.timeout if timeout is None else float(timeout)
+        deadline = time.monotonic() + wait
+        self._deadlines[topic] = deadline  # register *before* check(): see _on_liveliness
+        try:
+            if wait < 2 * _TICK:  # short timeout: let the waker aim at it now
+                with self._waker_cv:
+                    self._waker_cv.notify()
+            while True:
+                self._ensure_open()
+                self.check()
+                if time.monotonic() >= deadline:
+                    raise TransportTimeout(topic, wait)
+                try:
+                    sample = handler.recv()  # blocks without the GIL
+                except zenoh.ZError:  # channel closed: subscriber undeclared by close()
+                    self._ensure_open()
+                    raise TransportError(f"subscriber of '{topic}' closed") from None
+                data = sample.payload.to_bytes()
+                if data:
+                    return codec.decode(data)
+                # empty sample = wake-up: loop to re-check death / deadline
+        finally:
+            self._deadlines.pop(topic, None)
+
+    def poll(self, topic: str) -> dict | None:
+        """Non-blocking recv(): the next queued message, or None.
+
+        Like recv(), raises ParticipantDied when nothing is queued and a
+        watched participant has died.
+        """
+        self._ensure_open()
+        handler = self._handler(topic)
+        while True:
+            sample = handler.try_recv()
+            if sample is None:
+                self.check()
+                return None
+            data = sample.payload.to_bytes()
+            if data:
+                return codec.decode(data)
+
+    # ----------------------------------------------------------- liveliness
+    def watch(self, roles: Sequence[str]) -> None:
+        """Treat the loss of any of these roles' tokens as fatal (see check()).
+
+        The run's tokens are tracked from construction on (liveliness
+        subscriber with history, so tokens that existed before are seen), so
+        a role lost before watch() was called is reported too.
+        """
+        roles = [roles] if isinstance(roles, str) else list(roles)
+        for r in roles:
+            _check_name("role", r, allow_slash=False)
+        with self._lock:
+            self._watched.update(roles)
+
+    def unwatch(self, roles: Sequence[str]) -> None:
+        """Stop treating these roles' token loss as fatal (e.g. after a clean stop message)."""
+        roles = [roles] if isinstance(roles, str) else list(roles)
+        with self._lock:
+            self._watched.difference_update(roles)
+
+    def wait_for(self, roles: Sequence[str], timeout: float | None = None) -> None:
+        """Block until the tokens of all ``roles`` are present.
+
+        Raises TransportTimeout naming the missing roles (also in its
+        ``missing`` attribute) after ``timeout`` (default ``self.timeout``)
+        s, and ParticipantDied if a watched role is lost meanwhile.
+        """
+        roles = [roles] if isinstance(roles, str) else list(roles)
+        wait = self.timeout if timeout is None else float(timeout)
+        deadline = time.monotonic() + wait
+        with self._changed:
+            while True:
+                self._ensure_open()
+                self.check()
+                missing = sorted(set(roles) - self._present)
+                if not missing:
+                    return
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    err = TransportTimeout("alive", wait, waiting_for=", ".join(missing))
+                    err.missing = missing
+                    raise err
+                self._changed.wait(min(remaining, _WAIT_SLICE))
+
+    def alive(self) -> set[str]:
+        """Roles of this run whose liveliness token is present now (own role included)."""
+        with self._lock:
+            return set(self._present)
+
+    def check(self) -> None:
+        """Raise ParticipantDied(role) if a watched role was seen alive and then lost."""
+        dead = self._watched & self._lost  # both only change under the GIL
+        if dead:
+            raise ParticipantDied(sorted(dead)[0])
+
+    # --------------------------------------------------------------- closing
+    def close(self) -> None:
+        """Undeclare token, subscribers and publishers, close the session; idempotent.
+
+        A recv() blocked in another thread raises TransportError.
+        """
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            entities = [self._token, self._live_sub, *self._subs.values(), *self._pubs.values()]
+        with self._waker_cv:
+            self._waker_cv.notify()
+        if self._waker is not None and self._waker is not threading.current_thread():
+            self._waker.join(timeout=2 * _TICK + 1.0)
+        for ent in entities:
+            if ent is None:
+                continue
+            try:
+                ent.undeclare()  # a subscriber's undeclare also wakes its blocked reader
+            except Exception as exc:  # already gone with the session: harmless
+                log.debug("undeclare %r failed: %s", ent, exc)
+        session = getattr(self, "_session", None)
+        if session is not None:
+            try:
+                session.close()
+            except Exception as exc:
+                log.debug("session close failed: %s", exc)
+        log.debug("transport %s/%s closed", self.run_id, self.role)
+
+    def __enter__(self) -> Transport:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._closed else "open"
+        return f"Transport(run_id={self.run_id!r}, role={self.role!r}, {state})"

@@ -1,0 +1,17 @@
+"""``bdcouple dem``: the DEM process."""
+from __future__ import annotations
+
+from common.errors import SceneError
+from common.transport.participant import ParticipantArgs, run_solver
+
+
+def build_engine(scene):
+    """The DEM engine for a scene."""
+    if scene.dim == 1:
+        from dem_solver.chain1d import build_chain
+        return build_chain(scene)
+    raise SceneError("dim", scene.dim, "1 (the 3D DEM is not built yet)")
+
+
+def main(args: ParticipantArgs) -> None:
+    run_solver(build_engine(args.scene), args.scene, args.run_id, args.out_dir, listen=args.listen, connect=args.connect)

@@ -1,0 +1,72 @@
+"""The same coupled step as the three processes, in one process with no messaging.
+
+For tests of the physics without Zenoh, and as the in-process reference the
+transport benchmark compares against. The engines and the coupler are the
+ones the processes use; only the messages are replaced by function calls.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.io.scene import Scene
+from common.numerics.timestep import choose_dt, n_steps_for
+from interface_server.coupling import Coupler, SideData
+
+
+@dataclass
+class LocalRun:
+    """Histories of an in-process run: one row per step (index 0 = initial state)."""
+
+    dt: float
+    n_steps: int
+    coupler: Coupler | None
+    samples: dict = field(default_factory=dict)  # role -> list of sample dicts
+    residual: list = field(default_factory=list)  # max |constraint residual| after correction, m/s
+
+    def series(self, role: str, key: str) -> np.ndarray:
+        return np.array([s[key] for s in self.samples[role]])
+
+    def total_energy(self) -> np.ndarray:
+        """Sum over models of kinetic + internal - external work, J, per sample."""
+        tot = 0.0
+        for role in self.samples:
+            tot = tot + self.series(role, "energy/kinetic") + self.series(role, "energy/internal") \
+                - self.series(role, "energy/external_work")
+        return tot
+
+
+def run_local(scene: Scene, engines: dict, n_steps: int | None = None, record_every: int = 1) -> LocalRun:
+    """Run ``engines`` ({"dem": ..., "cnem": ...}, or one of them for a reference run) for the scene."""
+    coupled = scene.model == "coupled"
+    dt = choose_dt(scene, min(e.critical_dt() for e in engines.values()))
+    n = n_steps if n_steps is not None else n_steps_for(scene, dt)
+    coupler = None
+    if coupled:
+        cp = scene.coupling
+        sides = {r: SideData.from_message(r, e.bridge_description()) for r, e in engines.items()}
+        coupler = Coupler(sides["cnem"], sides["dem"], scene.bridge, cp.h_B, cp.junction_length, dt)
+    for e in engines.values():
+        e.start(dt)
+    run = LocalRun(dt, n, coupler, {r: [e.sample()] for r, e in engines.items()})
+    for step in range(1, n + 1):
+        v = {r: e.predict() for r, e in engines.items()}
+        if coupled:
+            res = coupler.solve(v["cnem"][:, 0], v["dem"][:, 0])
+            engines["cnem"].correct(res["g_cnem"].reshape(-1, 1))
+            engines["dem"].correct(res["g_dem"].reshape(-1, 1))
+            run.residual.append(res["residual"])
+        else:
+            for e in engines.values():
+                e.correct(None)
+        if step % record_every == 0 or step == n:
+            for r, e in engines.items():
+                run.samples[r].append(e.sample())
+    return run
+
+
+def steps_for_distance(scene: Scene, distance: float, dt: float) -> int:
+    """Steps for a wave at the bar speed to travel ``distance`` (m)."""
+    return int(math.ceil(distance / scene.material.bar_speed / dt))

@@ -1,0 +1,128 @@
+"""``bdcouple interface``: the interface process.
+
+Waits for both solvers' hello, builds the mediator space and the coupling
+operators, factorises A, fixes dt, answers setup; then every step receives
+both predicted velocity sets, solves the Lagrange system and returns the
+corrections; finally sends stop. Any failure sends stop(error) to the
+solvers that are still there.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from common.errors import ProtocolError, TransportTimeout
+from common.io.results import ResultFile
+from common.transport import protocol as P
+from common.numerics.timestep import choose_dt, n_steps_for
+from common.transport.participant import PROGRESS_PERIOD, ParticipantArgs
+from common.transport.session import Transport
+from interface_server.coupling import Coupler, SideData
+
+log = logging.getLogger(__name__)
+
+
+def _collect_hellos(tr: Transport, timeout: float) -> dict[str, dict]:
+    hellos: dict[str, dict] = {}
+    deadline = time.monotonic() + timeout
+    while len(hellos) < 2:
+        for role in P.SOLVER_ROLES:
+            if role in hellos:
+                continue
+            msg = tr.poll(P.to_interface(role))
+            if msg is not None:
+                hellos[role] = P.expect(msg, ("hello",), role)
+                if hellos[role].get("role") != role:
+                    raise ProtocolError(f"hello on {role}'s key from role {hellos[role].get('role')!r}")
+                log.info("hello from %s: %d bridge dofs", role, len(hellos[role]["bridge"]["ids"]))
+        tr.check()
+        if time.monotonic() > deadline:
+            missing = [r for r in P.SOLVER_ROLES if r not in hellos]
+            raise TransportTimeout(P.to_interface(missing[0]), timeout, ", ".join(missing) + " (hello)")
+        time.sleep(0.005)
+    return hellos
+
+
+def main(args: ParticipantArgs) -> None:
+    scene = args.scene
+    t_wall = time.perf_counter()
+    out = None
+    with Transport(args.run_id, "interface", listen=args.listen, connect=args.connect,
+                   timeout=scene.transport.timeout) as tr:
+        try:
+            for role in P.SOLVER_ROLES:
+                tr.subscribe(P.to_interface(role))
+            tr.watch(list(P.SOLVER_ROLES))
+            hellos = _collect_hellos(tr, scene.transport.handshake_timeout)
+            sides = {r: SideData.from_message(r, hellos[r]["bridge"]) for r in P.SOLVER_ROLES}
+            dt = choose_dt(scene, min(s.dt_crit for s in sides.values()))
+            n_steps = n_steps_for(scene, dt)
+            cp = scene.coupling
+            t0 = time.perf_counter()
+            coupler = Coupler(sides["cnem"], sides["dem"], scene.bridge, cp.h_B, cp.junction_length, dt)
+            setup_s = time.perf_counter() - t0
+            info = {"cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
+                    "energy_scale": sum(float(hellos[r].get("energy_scale", 0.0)) for r in P.SOLVER_ROLES)}
+            for role in P.SOLVER_ROLES:
+                tr.publish(P.to_solver(role), P.setup(dt, n_steps, scene.bridge, info))
+            log.info("dt = %.4g s (critical: dem %.4g s, cnem %.4g s), %d steps, Cond(A) = %.4g",
+                     dt, sides["dem"].dt_crit, sides["cnem"].dt_crit, n_steps, coupler.cond_A)
+
+            out = ResultFile(args.out_dir / "interface.h5", "interface", {
+                "role": "interface", "run_id": args.run_id, "dt": dt, "n_steps": n_steps, "model": scene.model,
+                "dim": scene.dim, "cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
+                "h_B": float(np.diff(coupler.x_B).mean()), "l": coupler.l, "L_B": cp.L_B,
+                "dt_crit_dem": sides["dem"].dt_crit, "dt_crit_cnem": sides["cnem"].dt_crit,
+                "setup_s": setup_s, "scene": scene.text})
+            out.static("mediator/x", coupler.x_B)
+            for name in ("time", "residual", "residual_before", "lambda_norm"):
+                out.series(name)
+            out.series("step", (), "i8")
+            out.series("multipliers/time")
+            out.series("multipliers/lambda", (coupler.n_mediator,))
+            out.start()
+
+            shapes = {r: (sides[r].ids.size, sides[r].positions.shape[1]) for r in P.SOLVER_ROLES}
+            last_progress = 0.0
+            seen_repeat_hello = set()
+            for n in range(1, n_steps + 1):
+                v = {}
+                for role in P.SOLVER_ROLES:
+                    msg = tr.recv(P.to_interface(role))
+                    while msg.get("kind") == "hello":  # a repeated hello sent before our setup arrived
+                        seen_repeat_hello.add(role)
+                        msg = tr.recv(P.to_interface(role))
+                    msg = P.expect(msg, ("step",), role)
+                    v[role] = P.check_vector(msg, "v", n, shapes[role], role)
+                res = coupler.solve(v["cnem"][:, 0], v["dem"][:, 0])
+                tr.publish(P.to_solver("cnem"), P.corr(n, res["g_cnem"].reshape(shapes["cnem"])))
+                tr.publish(P.to_solver("dem"), P.corr(n, res["g_dem"].reshape(shapes["dem"])))
+                t = n * dt
+                if n % scene.outputs.interval == 0 or n == n_steps:
+                    out.append("time", t)
+                    out.append("step", n)
+                    out.append("residual", res["residual"])
+                    out.append("residual_before", res["residual_before"])
+                    out.append("lambda_norm", float(np.linalg.norm(res["lambda"])))
+                if n % scene.outputs.field_interval == 0 or n == n_steps:
+                    out.append("multipliers/time", t)
+                    out.append("multipliers/lambda", res["lambda"])
+                now = time.perf_counter()
+                if now - last_progress > PROGRESS_PERIOD or n == n_steps:
+                    tr.publish(P.PROGRESS, P.progress("interface", n, n_steps, t))
+                    last_progress = now
+            for role in P.SOLVER_ROLES:
+                tr.publish(P.to_solver(role), P.stop("ok"))
+            out.close({"status": "ok", "wall_time_s": time.perf_counter() - t_wall})
+        except BaseException as exc:
+            reason = f"{type(exc).__name__}: {exc}"
+            for role in P.SOLVER_ROLES:
+                try:
+                    tr.publish(P.to_solver(role), P.stop("error", reason))
+                except Exception:  # the link may be gone already
+                    pass
+            if out is not None:
+                out.close({"status": "error", "error": reason, "wall_time_s": time.perf_counter() - t_wall})
+            raise

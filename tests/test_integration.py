@@ -1,0 +1,160 @@
+"""The real processes over Zenoh on loopback: `bdcouple run` end to end, failures, isolation.
+
+No mocks: each test starts the launcher (or the processes) as a user would.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.io.results import read_results, read_run
+
+pytestmark = pytest.mark.integration
+
+BDCOUPLE = [str(Path(sys.executable).parent / "bdcouple")]
+if not Path(BDCOUPLE[0]).exists():  # running from a source checkout
+    BDCOUPLE = [sys.executable, "-m", "common.cli.main"]
+
+
+def bdcouple(*args, timeout=180, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(BDCOUPLE + list(args), capture_output=True, text=True, timeout=timeout, **kw)
+
+
+def summary(run_dir: Path) -> dict:
+    out = bdcouple("report", str(run_dir), "--json")
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def processes_of(run_dir: Path) -> dict[str, int]:
+    """pid of each bdcouple participant whose command line writes into run_dir."""
+    found = {}
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        argv = [a.decode(errors="replace") for a in argv if a]
+        if "--out" in argv and argv[argv.index("--out") + 1] == str(run_dir):
+            for role in ("dem", "cnem", "interface"):
+                if role in argv:
+                    found[role] = int(pid)
+    return found
+
+
+def test_default_scene_end_to_end(tmp_path):
+    run = tmp_path / "run"
+    out = bdcouple("run", "--run-dir", str(run), "--no-progress")
+    assert out.returncode == 0, out.stdout + out.stderr
+    for name in ("run.h5", "dem.h5", "cnem.h5", "interface.h5", "scene.toml", "logs/dem.log"):
+        assert (run / name).exists(), name
+    s = summary(run)
+    assert s["reflected_energy_fraction"] < 0.01  # cubic weights, k h_C = 0.5: issue bound
+    assert abs(s["reflected_energy_fraction"] + s["transmitted_energy_fraction"] + s["trapped_energy_fraction"]
+               - 1.0) < 0.01  # energy balance
+    assert s["energy_drift"] < 0.01
+    assert s["max_constraint_residual"] < 1e-10  # m/s, round-off on ~7 m/s velocities
+    assert s["cond_A"] > 1 and s["steps"] > 100
+    assert 0.95 < s["transmission_coefficient"] < 1.05  # the packet passes whole (dispersion reshapes it slightly)
+    # run.h5 links every process file; each holds every step
+    data = read_run(run)
+    n = data["interface"]["attrs"]["n_steps"]
+    assert data["dem"]["step"][-1] == n and data["cnem"]["step"][-1] == n
+    assert data["interface"]["residual"].size == n
+    plots = bdcouple("report", str(run))
+    assert plots.returncode == 0 and len(list((run).rglob("*.png"))) >= 4
+
+
+def test_reference_runs_start_one_process(tmp_path):
+    for model in ("dem", "cnem"):
+        run = tmp_path / model
+        out = bdcouple("run", "chain1d-step", "--set", f"model={model}", "--set", "time.duration=10us",
+                       "--run-dir", str(run), "--no-progress")
+        assert out.returncode == 0, out.stderr
+        assert (run / f"{model}.h5").exists()
+        others = {"dem", "cnem", "interface"} - {model}
+        assert not any((run / f"{o}.h5").exists() for o in others)
+        assert not any((run / "logs" / f"{o}.log").exists() for o in others)
+
+
+def test_bad_scene_exits_2_and_starts_nothing(tmp_path):
+    out = bdcouple("run", "chain1d-step", "--set", "coupling.alpha=1.7", "--out", str(tmp_path))
+    assert out.returncode == 2
+    assert "coupling.alpha" in out.stderr and "1.7" in out.stderr
+    assert list(tmp_path.iterdir()) == []  # no run folder: nothing was started
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[material]\nE = "72.5 furlongs"\n')
+    out = bdcouple("run", str(bad), "--out", str(tmp_path / "o"))
+    assert out.returncode == 2 and "material.E" in out.stderr
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("victim", ["dem", "cnem", "interface"])
+def test_killing_a_participant_stops_everything(tmp_path, victim):
+    run = tmp_path / "run"
+    # long enough not to finish before the kill (~60 000 steps)
+    proc = subprocess.Popen(BDCOUPLE + ["run", "chain1d-step", "--set", "time.duration=800us", "--run-dir", str(run),
+                                        "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        pids = {}
+        while time.monotonic() < deadline:
+            pids = processes_of(run)
+            if len(pids) == 3 and (run / "interface.h5").exists():
+                break
+            time.sleep(0.1)
+        assert len(pids) == 3, f"processes found: {pids}"
+        time.sleep(1.5)  # let it step for a while
+        os.kill(pids[victim], signal.SIGKILL)
+        t_kill = time.monotonic()
+        out, err = proc.communicate(timeout=30)
+        elapsed = time.monotonic() - t_kill
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    assert elapsed < 10.0, f"launcher took {elapsed:.1f} s to stop"  # the issue's bound
+    assert f"participant '{victim}' failed" in err
+    time.sleep(0.5)
+    assert processes_of(run) == {}, "a participant outlived the run"
+    for role in ("dem", "cnem", "interface"):
+        data = read_results(run / f"{role}.h5")
+        steps = data["step"]
+        assert steps.size > 10, role  # rows written before the failure are there
+        assert np.all(np.diff(steps) == 1)  # and consecutive: nothing lost in the middle
+
+
+def test_two_runs_at_once_stay_apart(tmp_path):
+    """Two runs on one machine, same scene, different weights: each gives its own in-isolation result."""
+    runs = {w: tmp_path / w for w in ("linear", "constant")}
+    procs = {w: subprocess.Popen(BDCOUPLE + ["run", "chain1d-reflection", "--set", f"coupling.weight={w}",
+                                             "--run-dir", str(r), "--no-progress"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for w, r in runs.items()}
+    for w, p in procs.items():
+        out, err = p.communicate(timeout=180)
+        assert p.returncode == 0, err
+    from cnem_solver.bar1d import build_bar
+    from common.io.scene import load_scene
+    from dem_solver.chain1d import build_chain
+    from interface_server.local import run_local
+
+    for w, r in runs.items():
+        scene = load_scene("chain1d-reflection", [f"coupling.weight={w}"])
+        local = run_local(scene, {"dem": build_chain(scene), "cnem": build_bar(scene)})
+        data = read_run(r)
+        # same engines, same arithmetic: the processes reproduce the in-process run to round-off
+        np.testing.assert_allclose(data["dem"]["energy/pure"][-1], local.samples["dem"][-1]["energy/pure"],
+                                   rtol=1e-9)
+        np.testing.assert_allclose(data["cnem"]["checkpoints/velocity"][-1],
+                                   local.samples["cnem"][-1]["checkpoints/velocity"], rtol=1e-9, atol=1e-12)
