@@ -158,3 +158,27 @@ def test_two_runs_at_once_stay_apart(tmp_path):
                                    rtol=1e-9)
         np.testing.assert_allclose(data["cnem"]["checkpoints/velocity"][-1],
                                    local.samples["cnem"][-1]["checkpoints/velocity"], rtol=1e-9, atol=1e-12)
+
+
+def test_constant_weights_study(tmp_path):
+    """Paper section 4.2.2 with both force weightings, over the real processes (12 runs).
+
+    The per-particle form reproduces the paper's impedance analogy (t = 2 alpha_D / (alpha + alpha_D),
+    r = (alpha - alpha_D)/(alpha + alpha_D)) and breaks the energy balance; the per-bond form transmits
+    the step whole and conserves energy.
+    """
+    out = bdcouple("study", "weights", "--out", str(tmp_path / "study"), timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = {(r["form"], r["alpha"]): r for r in json.loads((tmp_path / "study" / "results.json").read_text())}
+    assert (tmp_path / "study" / "constant_weights.png").stat().st_size > 10_000
+    for alpha in (0.3, 0.5, 0.8):
+        bond, part = rows[("bond", alpha)], rows[("particle", alpha)]
+        # bond form: no reflection of the main wave (plateau noise and the lumped bar's dispersion ~1-2 %)
+        assert abs(bond["t"] - 1.0) < 0.03 and abs(bond["r"]) < 0.03
+        assert abs(bond["total"] - 1.0) < 0.01  # energy balance within 1 % (measured 1e-5)
+        # particle form: the impedance analogy, within the plateau noise
+        ad = 1 - alpha
+        assert part["t"] == pytest.approx(2 * ad / (alpha + ad), abs=0.03)
+        assert part["r"] == pytest.approx((alpha - ad) / (alpha + ad), abs=0.03)
+    assert rows[("particle", 0.3)]["total"] > 1.3  # energy created (measured 1.90)
+    assert rows[("particle", 0.8)]["total"] < 0.7  # energy destroyed (measured 0.60)

@@ -356,14 +356,14 @@ def test_make_plots_and_report(tmp_path):
     assert names == ["checkpoint_displacement.png", "checkpoint_velocity.png", "constraint_residual.png",
                      "energy.png", "spacetime_velocity.png"]
     for p in paths:
-        assert p.parent == run / "plots"
+        assert p.parent == run / "report"
         _assert_png_not_blank(p)
     # the space-time diagram is mostly coloured (the field covers the axes)
     import matplotlib.image as mpimg
-    img = mpimg.imread(run / "plots" / "spacetime_velocity.png")[..., :3]
+    img = mpimg.imread(run / "report" / "spacetime_velocity.png")[..., :3]
     assert np.mean(np.ptp(img, axis=-1) > 0.1) > 0.02      # saturated (red/blue) pixels present
 
-    out = tmp_path / "report"
+    out = tmp_path / "elsewhere"
     rep = make_report(run, out)
     assert rep["summary"] == out / "summary.json"
     loaded = json.loads(rep["summary"].read_text())

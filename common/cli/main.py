@@ -4,6 +4,7 @@
     bdcouple dem|cnem|interface --scene F --run-id ID --out DIR [--listen EP] [--connect EP]
     bdcouple scenes [list] | scenes show NAME
     bdcouple report RUN [--json]
+    bdcouple study weights
     bdcouple bench transport
 
 The participant commands are found by name through the
@@ -90,6 +91,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--json", action="store_true", help="print the JSON summary instead of writing plots")
     rp.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: RUN/report)")
 
+    st = sub.add_parser("study", help="parameter studies over the real processes (tables and figures)")
+    st.add_argument("what", choices=["weights"])
+    st.add_argument("--out", type=Path, default=None, help="study folder (default: studies/<what>-<time>)")
+    st.add_argument("--progress", action="store_true", help="show each run's progress bar")
+
     b = sub.add_parser("bench", help="benchmarks (ratios measured in one run)")
     b.add_argument("what", choices=["transport"])
     b.add_argument("--steps", type=int, default=2000)
@@ -170,6 +176,16 @@ def _cmd_report(a) -> int:
     return 0
 
 
+def _cmd_study(a) -> int:
+    from common.cli.study import default_study_dir, run_weights_study
+
+    out = a.out if a.out is not None else default_study_dir(a.what)
+    run_weights_study(out, progress=a.progress)
+    print((out / "table.md").read_text(), end="")
+    print(f"study folder: {out} (table.md, results.json, constant_weights.png)")
+    return 0
+
+
 def _cmd_bench(a) -> int:
     from common.transport.bench import bench_transport, format_table
 
@@ -183,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     role = a.command if a.command in ("dem", "cnem", "interface") else None
     _setup_logging(a.log_level, role)
     handlers = {"run": _cmd_run, "scenes": _cmd_scenes, "check": _cmd_check, "report": _cmd_report,
-                "bench": _cmd_bench, "dem": _cmd_participant, "cnem": _cmd_participant,
+                "bench": _cmd_bench, "study": _cmd_study, "dem": _cmd_participant, "cnem": _cmd_participant,
                 "interface": _cmd_participant}
     try:
         return handlers[a.command](a)

@@ -17,8 +17,13 @@ optional pieces give ``None`` metrics or skipped plots, never an exception):
   constraint residual after correction), ``residual_before`` (n,) m/s,
   ``lambda_norm`` (n,); root attributes ``cond_A``, ``n_mediator``, ...;
 * run.h5 attributes: ``model``, ``source_side``, ``load_kind``,
-  ``wall_time_s``, ``steps``, ``dt`` and optionally ``incident_checkpoint``,
-  ``transmitted_checkpoint``, ``bridge_x0``, ``bridge_x1`` (m).
+  ``wall_time_s``, ``steps``, ``dt`` (the last three fall back to the
+  process files' ``wall_time_s``, ``n_steps``, ``dt``) and optionally
+  ``incident_checkpoint``, ``transmitted_checkpoint``, ``bridge_x0``,
+  ``bridge_x1`` (m), ``scene_name``, ``status``, ``failed_role``.
+
+Summary written by :func:`write_summary` to ``run_dir/summary.json``; plots
+by :func:`make_plots` to ``run_dir/report/`` (the folder the CLI announces).
 
 Entry points: :func:`summarize`, :func:`write_summary`, :func:`make_plots`,
 :func:`make_report`.
@@ -43,7 +48,7 @@ __all__ = ["summarize", "write_summary", "make_plots", "make_report", "SUMMARY_N
 SOLVER_ROLES = ("dem", "cnem")
 DEFAULT_CHECKPOINT = {"dem": "DemCheckPoint", "cnem": "CnemCheckPoint"}
 SUMMARY_NAME = "summary.json"
-PLOTS_DIR_NAME = "plots"
+PLOTS_DIR_NAME = "report"
 
 #: An arrival ends when |v| stays below this fraction of the arrival's running peak.
 END_FRACTION = 0.05
@@ -124,7 +129,10 @@ def _run_attr(run: dict, key: str, *roles_attr: str) -> Any:
 
 
 def _scene_name(run: dict, run_dir: Path) -> str:
-    """A human name for titles: scene name/title from the TOML text, else the run folder name."""
+    """A human name for titles: run.h5 ``scene_name``, else name/title from the scene TOML, else the folder name."""
+    name = run.get("attrs", {}).get("scene_name")
+    if isinstance(name, str) and name.strip():
+        return name.strip()
     text = run.get("scene") or ""
     if text:
         try:
@@ -711,9 +719,11 @@ def summarize(run_dir) -> dict:
     Keys (``None`` where a quantity cannot be defined from the data present):
 
     * ``model``, ``steps``, ``dt`` (s), ``wall_time_s`` (s), ``source_side``,
-      ``load_kind``, ``scene``, ``roles`` and ``status`` (per role: the
-      file's final ``status`` attribute, or "incomplete" for a file closed
-      without one, e.g. after a kill);
+      ``load_kind``, ``scene``, ``roles``, ``missing_roles``, ``run_status``
+      and ``failed_role`` (run.h5) and ``status`` (per role: the file's final
+      ``status`` attribute, or "incomplete" for a file closed without one,
+      e.g. after a kill); run.h5 attributes win, process-file attributes
+      (``n_steps``, ``dt``, ``wall_time_s``) fill in;
     * ``energy_drift`` (-): with total(t) = sum over the models present of
       (kinetic + internal - external_work) -- i.e. the energy E0 at the first
       sample plus the external work done since -- it is
@@ -733,16 +743,25 @@ def summarize(run_dir) -> dict:
       default "DemCheckPoint"/"CnemCheckPoint" of the source model) and the
       transmitted checkpoint T (``transmitted_checkpoint``, default the other
       model's).  Packet loads: t = <v_T(t + tau), v_inc> / <v_inc, v_inc> at
-      the lag where |xcorr| is largest, r_v the same with the reflected part
-      of v_I (windowing in :func:`_coefficients_xcorr`).  Step loads
+      the lag where |xcorr| is largest (tau >= 0), r_v the same with the
+      reflected part of v_I.  Windows: the incident pulse v_inc is v_I from
+      the start of the record to the end of its first arrival -- where |v_I|,
+      after the peak, has fallen below 5 % of the peak and stays there for
+      one carrier period (3 x FWHM for a one-signed pulse); the transmitted
+      pulse is T's first arrival cut the same way; the reflected part is
+      the next arrival at I after v_inc, or, when checkpoint positions and
+      ``bridge_x0``/``bridge_x1`` are known, what arrives at I when the
+      geometry says the reflection should (details in
+      :func:`_coefficients_xcorr`).  Step loads
       (load_kind = "step"): plateau means (:func:`_coefficients_plateau`),
       falling back to the cross-correlation of dv/dt.  Convention:
       ``reflection_coefficient = -r_v``, the ratio of reflected to incident
       *stress* (sigma = -Z v for a wave running towards +x, +Z v towards -x),
       while t is the velocity ratio; velocity continuity
       v_inc + v_ref = v_tr then gives t + r = 1 at a weight/impedance jump.
-      ``coefficient_method``, the checkpoints used and the lags (s) are
-      reported too;
+      ``coefficient_method``, the checkpoints used, the lags (s),
+      ``coefficient_sum`` = t + r and ``energy_fraction_sum`` are reported
+      too;
     * ``max_constraint_residual`` (m/s): max of the interface ``residual``;
       ``cond_A`` (-) from the interface attributes.
 
@@ -779,6 +798,8 @@ def summarize(run_dir) -> dict:
         "roles": list(run.get("roles", [])),
         "missing_roles": list(run.get("missing_roles", [])),
         "status": {r: run[r]["attrs"].get("status", "incomplete") for r in run.get("roles", [])},
+        "run_status": attrs.get("status"),
+        "failed_role": attrs.get("failed_role"),
     }
     summary.update(_energy_metrics(run, solver_roles, model, source))
     fr = [summary[k] for k in ("reflected_energy_fraction", "transmitted_energy_fraction", "trapped_energy_fraction")]
@@ -1014,7 +1035,7 @@ def _plot_spacetime(run: dict, roles: list[str], title: str, path: Path, out: li
 
 
 def make_plots(run_dir, out_dir=None) -> list[Path]:
-    """Write the PNG plots of a run folder into ``out_dir`` (default ``run_dir/plots``); return their paths.
+    """Write the PNG plots of a run folder into ``out_dir`` (default ``run_dir/report``); return their paths.
 
     * ``checkpoint_velocity.png`` (m/s) and ``checkpoint_displacement.png``
       (m): one panel per checkpoint name vs time, dem and cnem curves

@@ -120,7 +120,7 @@ class Load:
 
     ``packet``: a Gaussian-modulated wave packet u = magnitude exp(-((x-x0)/width)^2)
     cos(k (x-x0)) moving in ``direction`` (-1 toward -x), with k from
-    ``wavelength`` or ``kh`` (k times h_C); ``step``: an axial force
+    ``wavelength`` or ``kh`` (k times h_C; ``kh = 0`` is a plain Gaussian pulse); ``step``: an axial force
     ``magnitude`` (N) at the free end x = length, ramped over ``rise_time``
     then held; ``velocity``: uniform initial velocity ``magnitude`` (m/s).
     """
@@ -246,7 +246,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
                  "L_B": ("length", ">0"), "force_weighting": ("choice:" + ",".join(FORCE_WEIGHTINGS), "")},
     "load": {"kind": ("choice:" + ",".join(LOAD_KINDS), ""), "magnitude": ("any", ""),
              "rise_time": ("time", ">=0"), "center": ("length|auto", ""), "width": ("length|auto", ">0"),
-             "wavelength": ("length|auto", ">0"), "kh": ("dimensionless|auto", ">0"), "direction": ("int", "-1 or 1")},
+             "wavelength": ("length|auto", ">0"), "kh": ("dimensionless|auto", ">=0"), "direction": ("int", "-1 or 1")},
     "bc": {"clamped": ("list", "")},
     "time": {"duration": ("time", ">0"), "safety": ("dimensionless", "(0,1]"), "dt": ("time|auto", ">0"),
              "allow_unstable": ("bool", "")},
@@ -422,6 +422,8 @@ def _check_consistency(s: Scene) -> None:
             raise SceneError("load.kh", s.load.kh, "give either load.wavelength or load.kh, not both")
         if s.load.wavelength is None and s.load.kh is None:
             raise SceneError("load.wavelength", None, "a packet needs load.wavelength or load.kh")
+        if s.load.kh == 0 and s.load.width is None:
+            raise SceneError("load.width", None, "a plain Gaussian pulse (load.kh = 0) needs load.width")
     if s.time.dt is not None and s.time.dt > s.time.duration:
         raise SceneError("time.dt", s.time.dt, f"<= time.duration = {s.time.duration:g} s")
     for cp in s.outputs.checkpoints:

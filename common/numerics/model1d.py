@@ -42,7 +42,7 @@ def packet_parameters(scene: Scene) -> tuple[float, float, float, float]:
     b1 = scene.bridge[1]
     L = scene.geometry.length
     x0 = ld.center if ld.center is not None else b1 + 0.6 * (L - b1)
-    width = ld.width if ld.width is not None else 2 * math.pi / k
+    width = ld.width if ld.width is not None else 2 * math.pi / k  # kh = 0 requires a width (scene check)
     return k, x0, width, ld.magnitude
 
 

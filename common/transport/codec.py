@@ -22,7 +22,9 @@ run code on decode.  Unsupported values raise :class:`common.errors.CodecError`
 naming the offending type and its key path (e.g. ``msg['state']['u'][3]``).
 Messages larger than ``max_bytes`` (default :data:`MAX_MESSAGE_BYTES`) are
 refused on both sides, and corrupt input raises ``CodecError`` rather than
-any msgpack/numpy exception.
+any msgpack/numpy exception.  (The one foreign value decode lets through is
+msgpack's own timestamp extension, -1, which comes back as a harmless
+``msgpack.Timestamp``; encode never produces it.)
 """
 from __future__ import annotations
 
@@ -37,8 +39,9 @@ from common.errors import CodecError
 __all__ = ["MAX_MESSAGE_BYTES", "NDARRAY_EXT", "SUPPORTED_DTYPES", "encode", "decode"]
 
 #: Largest encoded message accepted by :func:`encode` and :func:`decode`
-#: (256 MiB).  A coupling message is 1 kB - 10 MB; anything near this limit is
-#: a bug (e.g. a whole mesh sent every step) and would stall the link.
+#: (256 MiB).  Coupling messages are kB to a few MB; a message near this limit
+#: is a bug (e.g. a whole mesh sent every step) and would stall the link for
+#: seconds, so it is refused instead of being sent.
 MAX_MESSAGE_BYTES = 256 * 2**20
 
 #: msgpack extension type code used for numpy arrays (application range 0..127).
@@ -75,7 +78,8 @@ _PLAIN_LEAVES = frozenset({type(None), bool, float, str, bytes, bytearray})
 # caches are cold, and then every extra numpy call costs microseconds
 # (measured: encode+decode of 1024 float64 takes 8 us back to back, 35 us
 # after a 1 ms sleep; 11 us for a plain bytes payload).
-# Keyed by the wire (little-endian) dtypes, which are the native ones on
+#
+# _ENC_PREFIX is keyed by the wire (little-endian) dtypes, which are the native ones on
 # little-endian hosts; anything else (big-endian arrays) takes the slow path.
 _ENC_PREFIX: dict[np.dtype, bytes] = {
     np.dtype(code): bytes([len(code)]) + code.encode("ascii") for code in SUPPORTED_DTYPES
@@ -126,7 +130,8 @@ def _check(obj: Any, path: tuple, depth: int, budget: list[int], max_bytes: int)
             if type(v) not in _PLAIN_LEAVES:
                 _check(v, path + (k,), depth + 1, budget, max_bytes)
         return
-    if isinstance(obj, (list, tuple)):
+    if isinstance(obj, (list, tuple)) and not isinstance(obj, msgpack.ExtType):
+        # (ExtType is a namedtuple, but msgpack would pack it as a raw extension.)
         # Inline fast path: long lists of floats/str must not cost a call each.
         for i, v in enumerate(obj):
             if type(v) not in _PLAIN_LEAVES:

@@ -70,8 +70,22 @@ it puts to itself (``Locality.SESSION_LOCAL``) from a small "waker" thread
 when the recv deadline passes or a watched participant dies; a real message
 is never empty (a msgpack map is >= 1 byte).
 
-End to end with codec and this class (:mod:`common.transport.bench`,
-1000 float64 = 8 kB each way): see the report in bench.py's docstring.
+End to end, codec and this class included (:mod:`common.transport.bench`,
+echo peer in a subprocess, 2000-4000 round trips after 200 warm-up; ranges
+over 3 runs, 7 at 8 kB)::
+
+    n float64 each way      RTT median      RTT p99      splu solve median
+    100    (0.8 kB)         238-316 us     487-640 us        4-7 us
+    1000   (8 kB)           133-336 us     328-1056 us      17-30 us
+    10000  (80 kB)          261-397 us     628-1793 us     152-157 us
+
+The spread is the VM drifting between runs (the same code measured 133 us
+and 336 us at 8 kB minutes apart), not noise within a run.  Of the 8 kB
+round trip, the codec costs 2 x ~9 us hot but up to 2 x ~35 us with the
+caches cold after the blocking wait (measured), which is why its array path
+is kept to a few C calls.  A SIGKILLed peer makes a blocked recv() raise
+ParticipantDied 3-4 ms after the kill (5 trials); a SIGSTOPped one after
+2.7 s (lease 3 s).
 """
 from __future__ import annotations
 
@@ -422,6 +436,11 @@ class Transport:
                 self.key(topic),
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
+                # Never deliver to this session's own subscribers: a participant
+                # does not receive what it publishes (other sessions, even in
+                # the same process, do).  Also keeps the empty SESSION_LOCAL
+                # wake-up samples the only local traffic on our subscribers.
+                allowed_destination=zenoh.Locality.REMOTE,
             )
         except zenoh.ZError as exc:
             raise TransportError(f"cannot declare publisher on '{self.key(topic)}': {exc}") from None
