@@ -314,6 +314,11 @@ def test_bit_flips_and_truncations_raise_only_codec_error():
         assert isinstance(out, dict)
 
 
+def _ext(data: bytes) -> bytes:
+    """A message whose value 'a' is an ndarray extension with the given raw data."""
+    return msgpack.packb({"a": msgpack.ExtType(codec.NDARRAY_EXT, data)})
+
+
 @pytest.mark.parametrize(
     "blob",
     [
@@ -322,10 +327,11 @@ def test_bit_flips_and_truncations_raise_only_codec_error():
         encode({"a": 1})[:-1],  # truncated
         encode({"a": 1}) + b"\x00",  # trailing bytes
         msgpack.packb({"a": msgpack.ExtType(99, b"xyz")}),  # unknown extension
-        msgpack.packb({"a": msgpack.ExtType(codec.NDARRAY_EXT, b"\x03<c8\x01" + bytes(8) + bytes(8))}),
-        msgpack.packb({"a": msgpack.ExtType(codec.NDARRAY_EXT, b"\x03<f8\x01" + (5).to_bytes(8, "little") + bytes(8))}),
-        msgpack.packb({"a": msgpack.ExtType(codec.NDARRAY_EXT, b"\x03<f8")}),  # header cut
-        msgpack.packb({"a": msgpack.ExtType(codec.NDARRAY_EXT, b"\x03<O8\x00")}),
+        # Array headers: len(dtype), dtype, ndim, ndim x uint64 dims, then data.
+        _ext(b"\x03<c8\x01" + (1).to_bytes(8, "little") + bytes(8)),  # complex dtype
+        _ext(b"\x03<f8\x01" + (5).to_bytes(8, "little") + bytes(8)),  # 5 dims, 1 value
+        _ext(b"\x03<f8"),  # header cut after the dtype
+        _ext(b"\x03<O8\x00"),  # object dtype
         msgpack.packb({b"bytes-key": 1}),
         msgpack.packb({1: 1}),
         b"\x81\xa1a\xa2\xff\xfe",  # invalid utf-8 in a str

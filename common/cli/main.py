@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: RUN/report)")
 
     st = sub.add_parser("study", help="parameter studies over the real processes (tables and figures)")
-    st.add_argument("what", choices=["weights"])
+    st.add_argument("what", choices=["weights", "packets"])
     st.add_argument("--out", type=Path, default=None, help="study folder (default: studies/<what>-<time>)")
     st.add_argument("--progress", action="store_true", help="show each run's progress bar")
 
@@ -177,12 +177,12 @@ def _cmd_report(a) -> int:
 
 
 def _cmd_study(a) -> int:
-    from common.cli.study import default_study_dir, run_weights_study
+    from common.cli.study import default_study_dir, run_packet_study, run_weights_study
 
     out = a.out if a.out is not None else default_study_dir(a.what)
-    run_weights_study(out, progress=a.progress)
+    {"weights": run_weights_study, "packets": run_packet_study}[a.what](out, progress=a.progress)
     print((out / "table.md").read_text(), end="")
-    print(f"study folder: {out} (table.md, results.json, constant_weights.png)")
+    print(f"study folder: {out} (table.md, results.json, figure)")
     return 0
 
 

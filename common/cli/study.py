@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from common.io.results import read_run
-from common.io.scene import Scene, load_scene
+from common.errors import BdcoupleError
+from common.io.scene import PACKET_CLEARANCE, Scene, load_scene
 
 log = logging.getLogger(__name__)
 
@@ -139,12 +140,12 @@ def run_weights_study(out_dir: Path, alphas=ALPHAS, forms=FORMS, progress: bool 
             code, step_dir = launch(step_scene, out_dir, progress=progress,
                                     run_dir=out_dir / f"step-{form}-{alpha}")
             if code:
-                raise RuntimeError(f"step run failed ({step_dir})")
+                raise BdcoupleError(f"step run failed ({step_dir})")
             pulse_scene = load_scene("chain1d-reflection", common + PULSE_OVERRIDES)
             code, pulse_dir = launch(pulse_scene, out_dir, progress=progress,
                                      run_dir=out_dir / f"pulse-{form}-{alpha}")
             if code:
-                raise RuntimeError(f"pulse run failed ({pulse_dir})")
+                raise BdcoupleError(f"pulse run failed ({pulse_dir})")
             coef = step_coefficients(step_dir, step_scene)
             bal = pulse_balance(pulse_dir)
             rows.append(Row(alpha, form, coef["t"], coef["r"], bal["reflected"], bal["transmitted"],
@@ -216,3 +217,94 @@ def plot_weights_study(rows: list[Row], out_dir: Path) -> Path:
 
 def default_study_dir(kind: str) -> Path:
     return Path("studies") / f"{kind}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+
+
+# ----------------------------------------------------------------------------- packets across the zone
+KHS = (0.25, 0.5, 1.0, 1.5, 2.0, 2.4, 4.0)
+PACKET_WEIGHTS = ("linear", "cubic")
+
+
+def packet_scene(kh: float, weight: str, width: float = 3e-3, L_B: float = 4e-3) -> Scene:
+    """A packet scene sized so that, at the end, the packet has left the zone and no wave has reached an end.
+
+    Duration: the packet's tail (PACKET_CLEARANCE widths behind the centre) crosses the zone at the slower of the
+    two group velocities (the chain's, and the bar's c cos(k h_C / 2) below the cutoff k h_C < pi),
+    plus 1 us. The pure parts on both sides are one bar-speed travel over that duration long.
+    """
+    base = load_scene("chain1d-reflection")
+    c, h_c, r = base.material.bar_speed, base.cnem.h, 2 * base.dem.mean_radius
+    k = kh / h_c
+    vg_d = c * math.cos(k * r / 2)
+    vg_c = c * math.cos(kh / 2) if kh < math.pi else vg_d
+    gap = 2e-3  # between the packet's front and the zone at t = 0
+    travel = L_B + 2 * PACKET_CLEARANCE * width + gap
+    duration = travel / min(vg_d, vg_c) + 1e-6
+    b0 = c * duration + 2e-3
+    x0 = b0 + L_B + gap + PACKET_CLEARANCE * width
+    length = b0 + L_B + c * duration + 4e-3
+    cps = (f'[{{name="CnemCheckPoint", model="cnem", x="{(b0 - 4e-3) * 1e3:.3f} mm"}}, '
+           f'{{name="OverlapCnemCheckPoint", model="cnem", x="{(b0 + L_B / 2) * 1e3:.3f} mm"}}, '
+           f'{{name="OverlapDemCheckPoint", model="dem", x="{(b0 + L_B / 2) * 1e3:.3f} mm"}}, '
+           f'{{name="DemCheckPoint", model="dem", x="{(b0 + L_B + 1e-3) * 1e3:.3f} mm"}}]')
+    return load_scene("chain1d-reflection", [
+        f"coupling.weight={weight}", f"load.kh={kh}", f"load.width={width}", f"load.center={x0}",
+        f"regions.dem_start={b0}", f"geometry.length={length}", f"coupling.L_B={L_B}",
+        f"time.duration={duration}", f"outputs.checkpoints={cps}", "outputs.field_interval=20"])
+
+
+def run_packet_study(out_dir: Path, khs=KHS, weights=PACKET_WEIGHTS, progress: bool = False) -> list[dict]:
+    """Reflected / transmitted / trapped energy of packets against k h_C, over the real processes."""
+    from common.cli.launcher import launch
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for weight in weights:
+        for kh in khs:
+            scene = packet_scene(kh, weight)
+            code, run_dir = launch(scene, out_dir, progress=progress, run_dir=out_dir / f"packet-{weight}-{kh}")
+            if code:
+                raise BdcoupleError(f"packet run failed ({run_dir})")
+            bal = pulse_balance(run_dir)
+            data = read_run(run_dir)
+            e = sum(data[m]["energy/kinetic"] + data[m]["energy/internal"] for m in ("dem", "cnem"))
+            rows.append({"weight": weight, "kh": kh, "above_cutoff": kh > math.pi, **bal,
+                         "energy_drift": float(np.max(np.abs(e - e[0])) / e[0]),
+                         "max_constraint_residual": float(np.max(data["interface"]["residual"]))})
+            log.info("%s kh %.2f: R %.4f T %.4f trapped %.4f", weight, kh, bal["reflected"], bal["transmitted"],
+                     bal["trapped"])
+    (out_dir / "results.json").write_text(json.dumps(rows, indent=2))
+    lines = ["| weight | k h_C | reflected E | transmitted E | trapped E | energy drift | max residual (m/s) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        note = " (above cutoff)" if r["above_cutoff"] else ""
+        lines.append(f"| {r['weight']} | {r['kh']:.2f}{note} | {r['reflected']:.4%} | {r['transmitted']:.4%} | "
+                     f"{r['trapped']:.4%} | {r['energy_drift']:.2e} | {r['max_constraint_residual']:.1e} |")
+    (out_dir / "table.md").write_text("\n".join(lines) + "\n")
+    _plot_packets(rows, out_dir)
+    return rows
+
+
+def _plot_packets(rows: list[dict], out_dir: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for weight, ls in (("linear", "-"), ("cubic", "--")):
+        sel = [r for r in rows if r["weight"] == weight]
+        kh = [r["kh"] for r in sel]
+        ax.semilogy(kh, [max(r["reflected"], 1e-7) for r in sel], "o" + ls, label=f"reflected ({weight})")
+        ax.semilogy(kh, [max(r["transmitted"], 1e-7) for r in sel], "s" + ls, label=f"transmitted ({weight})")
+    ax.axvline(math.pi, color="k", lw=0.8, ls=":")
+    ax.text(math.pi, 2e-7, "  continuum cutoff k h_C = pi", fontsize=8)
+    ax.set_xlabel("k h_C of the packet carrier")
+    ax.set_ylabel("energy / initial energy")
+    ax.set_title("Wave packets from the chain into the bar through the bridging zone")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out_dir / "packets.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

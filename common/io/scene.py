@@ -34,6 +34,7 @@ WEIGHTS = ("constant", "linear", "cubic")
 FORCE_WEIGHTINGS = ("bond", "particle")
 LOAD_KINDS = ("packet", "step", "velocity", "none")
 GEOMETRIES = ("bar1d",)
+PACKET_CLEARANCE = 3.5  # packet centre to bridging zone, in envelope widths: exp(-3.5^2) = 4.8e-6
 
 
 # --------------------------------------------------------------------------- sections
@@ -424,6 +425,17 @@ def _check_consistency(s: Scene) -> None:
             raise SceneError("load.wavelength", None, "a packet needs load.wavelength or load.kh")
         if s.load.kh == 0 and s.load.width is None:
             raise SceneError("load.width", None, "a plain Gaussian pulse (load.kh = 0) needs load.width")
+        if s.model == "coupled":
+            # the envelope must be negligible (< 5e-6) in the zone: the packet starts in one pure part
+            k = 2 * math.pi / s.load.wavelength if s.load.wavelength is not None else s.load.kh / s.cnem.h
+            width = s.load.width if s.load.width is not None else 2 * math.pi / k
+            b0, b1 = s.bridge
+            x0 = s.load.center if s.load.center is not None else b1 + 0.6 * (L - b1)
+            gap = min(abs(x0 - b0), abs(x0 - b1)) if not b0 <= x0 <= b1 else 0.0
+            if gap < PACKET_CLEARANCE * width:
+                raise SceneError("load.center", s.load.center if s.load.center is not None else "auto",
+                                 f"at least {PACKET_CLEARANCE} widths ({PACKET_CLEARANCE * width:g} m) from the "
+                                 f"bridging zone [{b0:g}, {b1:g}] m")
     if s.time.dt is not None and s.time.dt > s.time.duration:
         raise SceneError("time.dt", s.time.dt, f"<= time.duration = {s.time.duration:g} s")
     for cp in s.outputs.checkpoints:

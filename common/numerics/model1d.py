@@ -216,10 +216,7 @@ def build_model1d(scene: Scene, role: str, extent: tuple[float, float], n_cells:
         u = env * np.cos(kw * (x - xc))
         v = -d * vg * denv * np.cos(kw * (x - xc)) + d * omega * env * np.sin(kw * (x - xc))
         if coupled:
-            # the packet must start in one pure part: a packet straddling the zone starts unbalanced
-            inside = node_overlap & (np.abs(u) > 1e-6 * amp)
-            if np.any(inside):
-                raise SceneError("load.center", xc, "a packet (2.5 widths each side) clear of the bridging zone")
+            # the scene keeps the envelope below 5e-6 in the zone (PACKET_CLEARANCE); start the zone at rest
             u = np.where(node_overlap, 0.0, u)
             v = np.where(node_overlap, 0.0, v)
     elif ld.kind == "velocity":

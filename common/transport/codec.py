@@ -76,8 +76,9 @@ _PLAIN_LEAVES = frozenset({type(None), bool, float, str, bytes, bytearray})
 # dimensions; then the raw C-order little-endian bytes.  The hot path is kept
 # to a handful of C calls: after the blocking wait of a round trip the CPU
 # caches are cold, and then every extra numpy call costs microseconds
-# (measured: encode+decode of 1024 float64 takes 8 us back to back, 35 us
-# after a 1 ms sleep; 11 us for a plain bytes payload).
+# (measured, encode+decode of {"i": 0, "x": 1024 float64}: 6-8 us back to
+# back, 22-51 us right after a 0.1-1 ms sleep; a plain 8 kB bytes value
+# 2-3 us and 5-20 us).
 #
 # _ENC_PREFIX is keyed by the wire (little-endian) dtypes, which are the native ones on
 # little-endian hosts; anything else (big-endian arrays) takes the slow path.

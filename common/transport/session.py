@@ -13,8 +13,12 @@ Zenoh configuration (see :func:`_zenoh_config`) and why:
 * ``mode: peer`` with exactly the given ``listen`` / ``connect`` endpoints,
   multicast scouting OFF (no traffic outside the configured endpoints, no
   cross-talk between runs on one host), gossip ON so that two peers which
-  both connect to a third one learn about each other and connect directly
-  (peer-to-peer routing needs the full mesh).
+  both connect to a third one learn about each other and connect directly.
+  Zenoh peers do not relay for each other, so every pair of participants
+  that exchange messages needs a direct link, and a peer can only be dialed
+  if it listens: checked, two connect-only peers hanging off one listener
+  never see each other; give each of them a listen endpoint too and gossip
+  links them at once.
 * ``connect.exit_on_failure: false``, ``connect.timeout_ms: -1`` and a fast
   ``connect.retry`` (50 ms doubling up to 500 ms): the processes start in any
   order.  With exit_on_failure false, zenoh 1.10 returns from ``open()``
@@ -39,32 +43,36 @@ Zenoh configuration (see :func:`_zenoh_config`) and why:
   margin over scheduler hiccups: keep-alives are sent by zenoh's Rust
   threads, not by Python, so a solver holding the GIL does not starve them.
 * shared memory left at its default (enabled, used for messages > 3 kB
-  between processes of one host): measured neutral at 8-80 kB and 1.5x
-  faster at 800 kB (median RTT 0.87-0.97 ms vs 1.3-1.7 ms).
+  between processes of one host): measured neutral at 8-80 kB and 1.4-2x
+  faster at 800 kB (median RTT 0.87-0.97 ms vs 1.3-1.7 ms without).
 * publishers: RELIABLE + CongestionControl.BLOCK, so nothing is ever
   dropped; the receiving side never applies back-pressure because its
   FifoChannel is effectively unbounded (see _FIFO_CAPACITY).
 
 Receive mechanism.  Ping-pong between two processes on this 2-core VM,
-8192-byte payload, raw bytes without the codec.  The VM's speed drifts by
-2-3x from minute to minute, so separate runs cannot be compared; the
-mechanisms were therefore measured *paired*: one process pair, one
-subscriber per mechanism, blocks of 50 round trips per mechanism in turn,
-2000 round trips each, 7 repetitions (median RTT per repetition)::
+8192-byte payload, raw bytes without the codec.  Other jobs shared the 2
+cores during these measurements and moved the results by 2-3x from minute
+to minute, so separate runs cannot be compared; the mechanisms were
+therefore measured *paired*: one process pair, one subscriber per
+mechanism, blocks of 50 round trips per mechanism in turn, 2000 round trips
+each, 7 repetitions (median RTT per repetition, sorted)::
 
     FifoChannel, blocking Handler.recv()        81 112 171 220 226 231 241 us
     Callback(indirect=False) -> SimpleQueue    112 152 218 241 252 256 277 us
     Callback(indirect=True)  -> SimpleQueue     89 134 228 228 250 259 302 us
-    FifoChannel, try_recv + 100 us sleeps      390 391 389 406 412 413 424 us
+    FifoChannel, try_recv + 100 us sleeps      389 390 391 406 412 413 424 us
 
-Unpaired runs also showed that spinning (200 us on try_recv / get_nowait
-before blocking) is always *slower* (+100-200 us): with 2 cores the spinning
-receiver steals the CPU the zenoh threads of both processes need.  Raw TCP
-sockets doing the same ping-pong: 83-158 us.
+Unpaired runs also showed that spinning 200 us (on try_recv / get_nowait)
+before blocking was slower in every run (+50 to +400 us) and a 50 us spin
+gained nothing: with 2 cores the spinning receiver steals the CPU the zenoh
+threads of both processes need.  Raw TCP sockets doing the same ping-pong
+(one run, for scale): 83 us.  express=True publishers, shared memory off
+or transport lowlatency mode made no difference beyond the drift.
 
 The blocking ``Handler.recv()`` of a FifoChannel wins every paired run
-(10-40 us ahead of the callbacks: the zenoh thread hands the sample over
-without taking the GIL) and sleeps in the kernel, but it has no timeout.
+(8-51 us ahead of the best callback variant; presumably because the zenoh
+thread hands the sample over without taking the GIL) and sleeps in the
+kernel, but it has no timeout.
 :class:`Transport` therefore blocks in it and gets woken by an empty sample
 it puts to itself (``Locality.SESSION_LOCAL``) from a small "waker" thread
 when the recv deadline passes or a watched participant dies; a real message
@@ -79,11 +87,12 @@ over 3 runs, 7 at 8 kB)::
     1000   (8 kB)           133-336 us     328-1056 us      17-30 us
     10000  (80 kB)          261-397 us     628-1793 us     152-157 us
 
-The spread is the VM drifting between runs (the same code measured 133 us
-and 336 us at 8 kB minutes apart), not noise within a run.  Of the 8 kB
-round trip, the codec costs 2 x ~9 us hot but up to 2 x ~35 us with the
-caches cold after the blocking wait (measured), which is why its array path
-is kept to a few C calls.  A SIGKILLed peer makes a blocked recv() raise
+The spread is the machine's load changing between runs (the same code
+measured 133 us and 336 us at 8 kB minutes apart), not noise within a run.  Each side of
+the 8 kB round trip does one encode and one decode: 6-9 us together with hot
+caches but 22-51 us after a 0.1-1 ms sleep (measured), i.e. with the caches
+cold after the blocking wait, which is why the codec's array path is kept
+to a few C calls.  A SIGKILLed peer makes a blocked recv() raise
 ParticipantDied 3-4 ms after the kill (5 trials); a SIGSTOPped one after
 2.7 s (lease 3 s).
 """
@@ -239,6 +248,18 @@ class Transport:
     construction works but is only safe if the protocol guarantees nobody
     sends on that topic yet (measured: subscribing right after the token
     lost the first message in 8 of 15 trials).
+
+    A participant never receives its own publications (publishers are
+    declared with ``allowed_destination=REMOTE``); other Transports, even in
+    the same process, do.  Two participants that talk must be linked
+    directly (one connects to the other, or both listen and gossip links
+    them): zenoh peers do not relay.
+
+    Liveliness: the loss of a watched role (see :meth:`watch`) is sticky and
+    makes recv/poll/wait_for/check raise ParticipantDied; messages it sent
+    before dying are still delivered first.  A clean shutdown also removes
+    the token, so a protocol's final "stop" message should be followed by
+    :meth:`unwatch` on the receiving side.
 
     Threads: publish() may be called from any thread; each topic must have a
     single reader (recv/poll).  Callbacks on zenoh threads only update sets
