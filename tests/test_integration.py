@@ -182,3 +182,14 @@ def test_constant_weights_study(tmp_path):
         assert part["r"] == pytest.approx((alpha - ad) / (alpha + ad), abs=0.03)
     assert rows[("particle", 0.3)]["total"] > 1.3  # energy created (measured 1.90)
     assert rows[("particle", 0.8)]["total"] < 0.7  # energy destroyed (measured 0.60)
+
+
+def test_uniform_velocity_is_consistent_over_the_processes(tmp_path):
+    """Both models moving at the same uniform velocity: nothing to correct, every step (to round-off)."""
+    run = tmp_path / "run"
+    out = bdcouple("run", "chain1d-step", "--set", "load.kind=velocity", "--set", "load.magnitude=3 m/s",
+                   "--set", "bc.clamped=[]", "--set", "time.duration=2us", "--run-dir", str(run), "--no-progress")
+    assert out.returncode == 0, out.stderr
+    inter = read_results(run / "interface.h5")
+    assert np.max(inter["residual_before"]) < 1e-12  # m/s on 3 m/s: the operators are consistent
+    assert np.max(np.abs(read_results(run / "dem.h5")["checkpoints/velocity"] - 3.0)) < 1e-9

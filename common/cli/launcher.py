@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.errors import BdcoupleError, ParticipantDied
-from common.io.results import write_run_index
-from common.io.scene import Scene
+from common.io.results import read_results, write_run_index
+from common.io.scene import Scene, loads_scene
 from common.transport import protocol as P
 from common.transport.session import Transport, free_tcp_port, local_endpoint
 
@@ -194,3 +194,15 @@ def run_attributes(scene: Scene, run_id: str, wall: float, failed: Child | None)
         attrs["incident_checkpoint"] = "DemCheckPoint" if source == "dem" else "CnemCheckPoint"
         attrs["transmitted_checkpoint"] = "CnemCheckPoint" if source == "dem" else "DemCheckPoint"
     return attrs
+
+
+def index_run(run_dir: Path) -> Path:
+    """Write run.h5 for a run folder whose processes were started one by one (e.g. on several hosts)."""
+    run_dir = Path(run_dir)
+    files = {role: f"{role}.h5" for role in P.ROLES if (run_dir / f"{role}.h5").exists()}
+    if not files:
+        raise BdcoupleError(f"no dem.h5, cnem.h5 or interface.h5 in {run_dir}")
+    attrs = read_results(run_dir / next(iter(files.values())))["attrs"]
+    scene = loads_scene(attrs["scene"])
+    wall = max(float(read_results(run_dir / f)["attrs"].get("wall_time_s", 0.0)) for f in files.values())
+    return write_run_index(run_dir, files, scene.text, run_attributes(scene, str(attrs.get("run_id", "")), wall, None))

@@ -4,6 +4,7 @@
     bdcouple dem|cnem|interface --scene F --run-id ID --out DIR [--listen EP] [--connect EP]
     bdcouple scenes [list] | scenes show NAME
     bdcouple report RUN [--json]
+    bdcouple index RUN                                   run.h5 for processes started by hand
     bdcouple study weights
     bdcouple bench transport
 
@@ -86,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("scene")
     c.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
 
+    ix = sub.add_parser("index", help="write run.h5 for a run whose processes were started by hand (several hosts)")
+    ix.add_argument("run", type=Path)
+
     rp = sub.add_parser("report", help="plots and summary of a run folder")
     rp.add_argument("run", type=Path)
     rp.add_argument("--json", action="store_true", help="print the JSON summary instead of writing plots")
@@ -165,6 +169,13 @@ def _cmd_check(a) -> int:
     return 0
 
 
+def _cmd_index(a) -> int:
+    from common.cli.launcher import index_run
+
+    print(index_run(a.run))
+    return 0
+
+
 def _cmd_report(a) -> int:
     from common.io.report import make_plots, summarize
 
@@ -199,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     role = a.command if a.command in ("dem", "cnem", "interface") else None
     _setup_logging(a.log_level, role)
     handlers = {"run": _cmd_run, "scenes": _cmd_scenes, "check": _cmd_check, "report": _cmd_report,
-                "bench": _cmd_bench, "study": _cmd_study, "dem": _cmd_participant, "cnem": _cmd_participant,
+                "bench": _cmd_bench, "study": _cmd_study, "index": _cmd_index, "dem": _cmd_participant, "cnem": _cmd_participant,
                 "interface": _cmd_participant}
     try:
         return handlers[a.command](a)
