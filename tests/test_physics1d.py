@@ -61,11 +61,13 @@ def test_chain_dispersion(scene_factory, j):
     n, r = chain.n_dofs, chain.spacing
     k = j * math.pi / (n * r)  # free-free chain eigenmode cos(k r (i + 1/2))
     mode = np.cos(k * r * (np.arange(n) + 0.5))
-    omega_semi, _, _ = _measure_omega(chain, mode)
+    omega_semi, omega_num, dt = _measure_omega(chain, mode)
     c = scene.material.bar_speed
     theory = 2 * c / r * abs(math.sin(k * r / 2))  # eq. (7) with C/m = c^2/r^2 (eq. 11)
     # 1 % is the issue's bound; the measurement itself is good to ~1e-4 (20 periods, linear zero crossings)
     assert omega_semi == pytest.approx(theory, rel=1e-2)
+    # the time-discrete relation, eq. (22): sin(omega dt / 2) = sqrt(C/m) dt sin(k r / 2)
+    assert omega_num == pytest.approx(2 / dt * math.asin(dt / 2 * theory), rel=1e-3)
 
 
 @pytest.mark.parametrize("j", [3, 10, 30])
@@ -75,10 +77,50 @@ def test_bar_dispersion(scene_factory, j):
     x, h = bar.sys.x, bar.spacing
     L = x[-1] - x[0]
     k = j * math.pi / L  # lumped free-free bar eigenmode cos(k x)
-    omega_semi, _, _ = _measure_omega(bar, np.cos(k * x))
+    omega_semi, omega_num, dt = _measure_omega(bar, np.cos(k * x))
     c = scene.material.bar_speed
     theory = 2 * c / h * abs(math.sin(k * h / 2))  # eq. (14)
     assert omega_semi == pytest.approx(theory, rel=1e-2)
+    assert omega_num == pytest.approx(2 / dt * math.asin(dt / 2 * theory), rel=1e-3)  # eq. (23)
+
+
+@pytest.mark.parametrize("model,k_spacing", [("dem", 0.6), ("dem", 1.5), ("cnem", 0.6), ("cnem", 1.5)])
+def test_group_velocity(scene_factory, model, k_spacing):
+    """A narrow-band packet's energy centroid moves at v_gr = c cos(k s / 2) (paper eqs. 17, 18; s = r or h)."""
+    from common.numerics.model1d import Model1D  # noqa: F401  (the engines are Model1D)
+
+    base = scene_factory(model=model)
+    spacing = 2 * base.dem.mean_radius if model == "dem" else base.cnem.h
+    k = k_spacing / spacing
+    width = 6 * 2 * math.pi / k  # six wavelengths: narrow band, so the centroid moves at v_gr
+    # a bar long enough that the whole packet (+-3.5 widths) stays clear of both ends
+    scene = scene_factory(model=model, load__kh=k * base.cnem.h, load__width=f"{width}",
+                          geometry__length=f"{20 * width}", load__center=f"{12 * width}", regions__dem_start="0.04",
+                          outputs__checkpoints="[]")
+    eng = (build_chain if model == "dem" else build_bar)(scene)
+    s = eng.sys
+    dt = 0.8 * eng.critical_dt()
+    eng.start(dt)
+    xm = 0.5 * (s.x[1:] + s.x[:-1])
+
+    def centroid():
+        ke, ie = s.kinetic_per_node(), s.internal_per_spring()
+        return (np.dot(s.x, ke) + np.dot(xm, ie)) / (ke.sum() + ie.sum())
+
+    t, xc = [0.0], [centroid()]
+    n = int(4 * width / base.material.bar_speed / dt)  # travel ~ four widths
+    for _ in range(n):
+        s.predict()
+        s.correct(None, None)
+        t.append(s.t)
+        xc.append(centroid())
+    speed = -np.polyfit(t, xc, 1)[0]  # the packet travels toward -x
+    c = scene.material.bar_speed
+    omega_semi = 2 * c / spacing * math.sin(k * spacing / 2)
+    vg_semi = c * math.cos(k * spacing / 2)  # eqs. (17), (18)
+    # with central differences (eqs. 22-24), d omega / dk = v_gr,semi / cos(omega dt / 2)
+    vg_discrete = vg_semi / math.sqrt(1 - (dt / 2 * omega_semi) ** 2)
+    assert speed == pytest.approx(vg_discrete, rel=1e-3)  # measured 3e-5; the issue's bound is 1 %
 
 
 # ------------------------------------------------------------------ coupling operators

@@ -53,6 +53,36 @@ def chain_dispersion(k: float, spacing: float, c: float) -> tuple[float, float]:
     return omega, vg
 
 
+def packet_state(x: np.ndarray, k: float, xc: float, width: float, amp: float, direction: int, spacing: float,
+                 c: float, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Displacement (m) and velocity (m/s) of a Gaussian packet travelling in ``direction`` on a lumped chain.
+
+    u = amp exp(-((x - xc - d v_gr t)/width)^2) cos(k (x - xc) - d omega t) at t = 0. With ``dt`` the
+    velocity is the one velocity Verlet carries for that travelling wave, v_0 = (U(dt) - U(-dt)) / (2 dt)
+    with the time-discrete omega and v_gr (paper eqs. 22-24): a packet started with the continuous-time
+    velocity would shed a backward wave of relative amplitude ~ (omega dt)^2 / 8.
+    """
+    omega, vg = chain_dispersion(k, spacing, c)
+    if dt is not None:
+        s = 0.5 * dt * omega
+        if s >= 1.0:
+            raise SceneError("time.dt", dt, f"small enough to carry the packet (omega dt / 2 = {s:.3g} >= 1)")
+        big_omega = 2.0 / dt * math.asin(s)
+        vg = vg / math.sqrt(1.0 - s * s)
+        d = direction
+
+        def U(t):
+            return amp * np.exp(-(((x - xc - d * vg * t) / width) ** 2)) * np.cos(k * (x - xc) - d * big_omega * t)
+
+        return U(0.0), (U(dt) - U(-dt)) / (2.0 * dt)
+    d = direction
+    env = amp * np.exp(-(((x - xc) / width) ** 2))
+    denv = env * (-2.0 * (x - xc) / width**2)
+    u = env * np.cos(k * (x - xc))
+    v = -d * vg * denv * np.cos(k * (x - xc)) + d * omega * env * np.sin(k * (x - xc))
+    return u, v
+
+
 @dataclass
 class Model1D:
     """One 1D participant. ``sys`` is the integrated system; arrays are per node unless noted."""
@@ -66,6 +96,7 @@ class Model1D:
     spring_overlap: np.ndarray  # bool (n-1,), spring midpoint inside the zone
     checkpoints: list[tuple[str, int, float]]  # (name, node index, x)
     free_end: int | None
+    packet: tuple | None = None  # (k, xc, width, amp, direction) when the load is a packet
 
     # ---------------------------------------------------------------- engine protocol
     @property
@@ -94,6 +125,12 @@ class Model1D:
         return e0
 
     def start(self, dt: float) -> None:
+        """Fix dt; a packet's initial velocity is made exact for the time-discrete scheme (packet_state)."""
+        if self.packet is not None:
+            _, v = packet_state(self.sys.x, *self.packet, self.spacing, self.scene.material.bar_speed, dt)
+            v[self.node_overlap] = 0.0  # the zone starts at rest (the scene keeps the packet clear of it)
+            v[self.sys.fixed] = 0.0
+            self.sys.v[:] = v
         self.sys.start(dt)
 
     def predict(self) -> np.ndarray:
@@ -207,14 +244,11 @@ def build_model1d(scene: Scene, role: str, extent: tuple[float, float], n_cells:
     load = None
     free_end = n - 1 if abs(x[-1] - L) < _TOL * L else None
     ld = scene.load
+    packet = None
     if ld.kind == "packet":
         kw, xc, width, amp = packet_parameters(scene)
-        omega, vg = chain_dispersion(kw, h, mat.bar_speed)
-        d = ld.direction
-        env = amp * np.exp(-(((x - xc) / width) ** 2))
-        denv = env * (-2.0 * (x - xc) / width**2)
-        u = env * np.cos(kw * (x - xc))
-        v = -d * vg * denv * np.cos(kw * (x - xc)) + d * omega * env * np.sin(kw * (x - xc))
+        packet = (kw, xc, width, amp, ld.direction)
+        u, v = packet_state(x, *packet, h, mat.bar_speed)
         if coupled:
             # the scene keeps the envelope below 5e-6 in the zone (PACKET_CLEARANCE); start the zone at rest
             u = np.where(node_overlap, 0.0, u)
@@ -243,4 +277,5 @@ def build_model1d(scene: Scene, role: str, extent: tuple[float, float], n_cells:
             continue
         cps.append((name, int(np.argmin(np.abs(x - xc))), float(xc)))
     return Model1D(role=role, scene=scene, sys=sysm, spacing=h, bridge_dofs=bridge,
-                   node_overlap=node_overlap, spring_overlap=spring_overlap, checkpoints=cps, free_end=free_end)
+                   node_overlap=node_overlap, spring_overlap=spring_overlap, checkpoints=cps, free_end=free_end,
+                   packet=packet)
