@@ -1,0 +1,212 @@
+"""Velocity Verlet for spheres with translations and rotations, split for the bridging-domain coupling.
+
+The step (PHYSICS.md section 3, steps 1-6; the coupling acts on translations only)::
+
+    1. v_half = v_n + dt/2 (a*_n + g_n)          w_half = w_n + dt/2 T_n / I
+       x_{n+1} = x_n + dt v_half                  q_{n+1} = exp(dt w_half) q_n
+    2. f, T at (x_{n+1}, q_{n+1}) -> a*_{n+1} = f / m
+    3. v* = v_half + dt/2 a*_{n+1}                w_{n+1} = w_half + dt/2 T_{n+1} / I
+       -> :func:`predict` (the state then holds v*)
+    5. v_{n+1} = v* + dt/2 g_{n+1}                -> :func:`correct`
+    6. g_{n+1} is kept for the next half-kick (step 1).
+
+``exp(dt w)`` is the exact rotation by the angle |w| dt about w (world
+frame, hence a left quaternion product). The inertia of a sphere is
+isotropic, so Euler's equations reduce to ``I dw/dt = T`` with no gyroscopic
+term and the scheme is the symplectic kick-drift-kick splitting on
+R^3 x SO(3). Quaternions are renormalised after each drift (a round-off
+guard: the exact rotation keeps |q| = 1 to round-off already).
+
+``m`` and ``I`` default to the particles' own; the bridging domain passes the
+weighted ``alpha m`` and ``alpha I`` (PHYSICS.md section 3), and the per-bond
+weights go to the :class:`~dem_solver.bonds.BondForceField`.
+
+Critical time step: ``dt_crit = 2 / omega_max`` with omega_max^2 the largest
+eigenvalue of M^-1 K, K the linearised bond stiffness including the
+rotational dofs (:func:`critical_time_step`).
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from common.errors import SolverError
+from dem_solver.bonds import BondForceField, assemble_stiffness
+from dem_solver.state import BondSet, ParticleState, quat_from_rotvec, quat_multiply
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Dynamics:
+    """What the integrator carries between steps (SI units).
+
+    Attributes
+    ----------
+    field : the bond force field (kernel arrays, per-bond weights)
+    mass : (n,) kg, the (weighted) masses used for a = f / m
+    inertia : (n,) kg m^2, the (weighted) moments of inertia
+    f : (n, 3) N, total force at the current configuration (bonds + external)
+    t : (n, 3) N m, total torque at the current configuration
+    g : (n, 3) m/s^2, coupling correction acceleration on translations
+        (zeros when uncoupled), kept from :func:`correct` for the next step
+    f_ext, t_ext : (n, 3) or None, external (weighted) force and torque,
+        constant until replaced by the caller before :func:`predict`
+    """
+
+    field: BondForceField
+    mass: np.ndarray
+    inertia: np.ndarray
+    f: np.ndarray
+    t: np.ndarray
+    g: np.ndarray
+    f_ext: np.ndarray | None = None
+    t_ext: np.ndarray | None = None
+
+    def update_forces(self, state: ParticleState) -> None:
+        """f, t at the current state: bond forces plus the external loads."""
+        self.field.forces(state.x, state.q, self.f, self.t)
+        if self.f_ext is not None:
+            self.f += self.f_ext
+        if self.t_ext is not None:
+            self.t += self.t_ext
+
+    def kinetic_energy(self, state: ParticleState) -> float:
+        """(Weighted) translational + rotational kinetic energy, J."""
+        return state.kinetic_energy(self.mass, self.inertia)
+
+    def elastic_energy(self, state: ParticleState) -> float:
+        """(Weighted) bond elastic energy, J."""
+        return float(np.sum(self.field.energy(state.x, state.q)))
+
+
+def init(state: ParticleState, bonds: BondSet, *, bond_weight: np.ndarray | float | None = None,
+         mass: np.ndarray | None = None, inertia: np.ndarray | None = None,
+         f_ext: np.ndarray | None = None, t_ext: np.ndarray | None = None,
+         parallel: bool = False) -> Dynamics:
+    """Prepare the force field and the forces at the initial state (g = 0).
+
+    ``bond_weight`` (m,) or scalar: per-bond weights (bridging domain: alpha at
+    the bond midpoint); ``mass``, ``inertia`` (n,): weighted masses/inertias;
+    ``parallel``: use the per-bond parallel kernel and the race-free gather.
+    """
+    n = state.n
+    m_ = state.mass if mass is None else np.ascontiguousarray(mass, dtype=float)
+    i_ = state.inertia if inertia is None else np.ascontiguousarray(inertia, dtype=float)
+    if m_.shape != (n,) or i_.shape != (n,):
+        raise ValueError(f"mass and inertia must have shape ({n},)")
+    if np.any(m_ <= 0) or np.any(i_ <= 0):
+        raise ValueError("mass and inertia must be > 0 (clip the bridging weights to [eps, 1 - eps])")
+    field = BondForceField(bonds, n, bond_weight, parallel=parallel)
+    dyn = Dynamics(field=field, mass=m_, inertia=i_, f=np.zeros((n, 3)), t=np.zeros((n, 3)),
+                   g=np.zeros((n, 3)), f_ext=f_ext, t_ext=t_ext)
+    dyn.update_forces(state)
+    return dyn
+
+
+def predict(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
+    """Steps 1-3 in place: half-kick (with g_n), drift, new forces, half-kick without coupling.
+
+    On return ``state.v`` holds the predicted velocity v* (returned, a view),
+    ``state.w`` the final angular velocity w_{n+1} (rotations are not
+    constrained), ``dyn.f``, ``dyn.t`` the forces at x_{n+1}, q_{n+1}.
+    """
+    h = 0.5 * dt
+    inv_m = 1.0 / dyn.mass[:, None]
+    inv_i = 1.0 / dyn.inertia[:, None]
+    state.v += h * (dyn.f * inv_m + dyn.g)
+    state.w += h * (dyn.t * inv_i)
+    state.x += dt * state.v
+    state.q[:] = quat_multiply(quat_from_rotvec(dt * state.w), state.q)
+    state.q /= np.linalg.norm(state.q, axis=1)[:, None]
+    dyn.update_forces(state)
+    state.v += h * (dyn.f * inv_m)
+    state.w += h * (dyn.t * inv_i)
+    return state.v
+
+
+def correct(state: ParticleState, dyn: Dynamics, dt: float, g: np.ndarray | None = None) -> None:
+    """Steps 5-6: v_{n+1} = v* + dt/2 g and keep g for the next half-kick (g = None: uncoupled, g = 0)."""
+    if g is None:
+        dyn.g[:] = 0.0
+        return
+    dyn.g[:] = g
+    state.v += 0.5 * dt * dyn.g
+
+
+def step(state: ParticleState, dyn: Dynamics, dt: float) -> None:
+    """One uncoupled velocity-Verlet step (predict + correct with g = 0)."""
+    predict(state, dyn, dt)
+    correct(state, dyn, dt, None)
+
+
+# ---------------------------------------------------------------------- critical time step
+def generalized_mass(state: ParticleState, mass: np.ndarray | None = None,
+                     inertia: np.ndarray | None = None) -> np.ndarray:
+    """Diagonal of the generalised mass matrix (6n,): (m, m, m, I, I, I) per particle."""
+    m_ = state.mass if mass is None else mass
+    i_ = state.inertia if inertia is None else inertia
+    return np.column_stack([m_, m_, m_, i_, i_, i_]).reshape(-1)
+
+
+def omega_max_squared(state: ParticleState, bonds: BondSet, *, method: str = "lanczos",
+                      bond_weight: np.ndarray | float | None = None, mass: np.ndarray | None = None,
+                      inertia: np.ndarray | None = None, tol: float = 1e-6) -> float:
+    """Largest eigenvalue of M^-1 K (rad^2/s^2), K the linearised bond stiffness (translations + rotations).
+
+    Computed on the symmetric similar matrix M^-1/2 K M^-1/2.
+    ``method``:
+
+    * ``"lanczos"`` - Krylov (implicitly restarted Lanczos, scipy ``eigsh``),
+      the converged form of power iteration; relative accuracy ``tol``;
+    * ``"power"`` - plain power iteration with a Rayleigh quotient (stops
+      when it changes by less than ``tol``); a lower bound that converges
+      slowly when the top eigenvalues cluster;
+    * ``"gershgorin"`` - max absolute row sum: a guaranteed upper bound
+      (a safe, pessimistic dt).
+    """
+    K = assemble_stiffness(bonds, state.x, state.n, weight=bond_weight)
+    s = 1.0 / np.sqrt(generalized_mass(state, mass, inertia))
+    A = sp.diags(s) @ K @ sp.diags(s)
+    A = sp.csr_matrix(A)
+    if A.nnz == 0:
+        return 0.0
+    if method == "gershgorin":
+        return float(np.max(np.asarray(abs(A).sum(axis=1)).ravel()))
+    if method == "power":
+        rng = np.random.default_rng(12345)
+        v = rng.standard_normal(A.shape[0])
+        v /= np.linalg.norm(v)
+        lam = 0.0
+        for _ in range(20000):
+            u = A @ v
+            lam_new = float(v @ u)
+            v = u / np.linalg.norm(u)
+            if abs(lam_new - lam) <= tol * abs(lam_new):
+                return lam_new
+            lam = lam_new
+        log.warning("power iteration did not converge to %g; returning %g", tol, lam)
+        return lam
+    if method == "lanczos":
+        if A.shape[0] <= 12:
+            return float(np.linalg.eigvalsh(A.toarray())[-1])
+        val = spla.eigsh(A, k=1, which="LA", tol=tol, return_eigenvectors=False,
+                         v0=np.random.default_rng(12345).standard_normal(A.shape[0]))
+        return float(val[0])
+    raise ValueError(f"method must be 'lanczos', 'power' or 'gershgorin', got {method!r}")
+
+
+def critical_time_step(state: ParticleState, bonds: BondSet, *, method: str = "lanczos",
+                       bond_weight: np.ndarray | float | None = None, mass: np.ndarray | None = None,
+                       inertia: np.ndarray | None = None, tol: float = 1e-6) -> float:
+    """dt_crit = 2 / omega_max of velocity Verlet, s (see :func:`omega_max_squared`); apply a safety factor 0.5-0.8."""
+    w2 = omega_max_squared(state, bonds, method=method, bond_weight=bond_weight, mass=mass,
+                           inertia=inertia, tol=tol)
+    if not w2 > 0:
+        raise SolverError("no bond stiffness: the critical time step is unbounded")
+    return 2.0 / math.sqrt(w2)
