@@ -57,6 +57,8 @@ class Dynamics:
         (zeros when uncoupled), kept from :func:`correct` for the next step
     f_ext, t_ext : (n, 3) or None, external (weighted) force and torque,
         constant until replaced by the caller before :func:`predict`
+    fixed : (n,) bool or None, clamped particles: they feel no force or
+        torque, so (started at rest) they never move
     """
 
     field: BondForceField
@@ -67,14 +69,18 @@ class Dynamics:
     g: np.ndarray
     f_ext: np.ndarray | None = None
     t_ext: np.ndarray | None = None
+    fixed: np.ndarray | None = None
 
     def update_forces(self, state: ParticleState) -> None:
-        """f, t at the current state: bond forces plus the external loads."""
+        """f, t at the current state: bond forces plus the external loads (zero on fixed particles)."""
         self.field.forces(state.x, state.q, self.f, self.t)
         if self.f_ext is not None:
             self.f += self.f_ext
         if self.t_ext is not None:
             self.t += self.t_ext
+        if self.fixed is not None:
+            self.f[self.fixed] = 0.0
+            self.t[self.fixed] = 0.0
 
     def kinetic_energy(self, state: ParticleState) -> float:
         """(Weighted) translational + rotational kinetic energy, J."""
@@ -88,7 +94,7 @@ class Dynamics:
 def init(state: ParticleState, bonds: BondSet, *, bond_weight: np.ndarray | float | None = None,
          mass: np.ndarray | None = None, inertia: np.ndarray | None = None,
          f_ext: np.ndarray | None = None, t_ext: np.ndarray | None = None,
-         parallel: bool = False) -> Dynamics:
+         fixed: np.ndarray | None = None, parallel: bool = False) -> Dynamics:
     """Prepare the force field and the forces at the initial state (g = 0).
 
     ``bond_weight`` (m,) or scalar: per-bond weights (bridging domain: alpha at
@@ -104,7 +110,7 @@ def init(state: ParticleState, bonds: BondSet, *, bond_weight: np.ndarray | floa
         raise ValueError("mass and inertia must be > 0 (clip the bridging weights to [eps, 1 - eps])")
     field = BondForceField(bonds, n, bond_weight, parallel=parallel)
     dyn = Dynamics(field=field, mass=m_, inertia=i_, f=np.zeros((n, 3)), t=np.zeros((n, 3)),
-                   g=np.zeros((n, 3)), f_ext=f_ext, t_ext=t_ext)
+                   g=np.zeros((n, 3)), f_ext=f_ext, t_ext=t_ext, fixed=fixed)
     dyn.update_forces(state)
     return dyn
 

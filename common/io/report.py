@@ -812,7 +812,50 @@ def summarize(run_dir) -> dict:
     summary["max_constraint_residual"] = (float(np.nanmax(res)) if res is not None and np.isfinite(res).any()
                                           else None)
     summary["cond_A"] = _finite_float(itf["attrs"].get("cond_A")) if itf is not None else None
+    summary.update(_beam_metrics(run, solver_roles))
     return _jsonable(summary)
+
+
+def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
+    """u_mean / f0 of the free-end response next to beam theory (3D beam scenes).
+
+    The response is the free end's mean displacement along the load (x for
+    ``step``, y for ``transverse``) or its mean rotation about x (``torque``);
+    u_mean is its time mean over the run, f0 its dominant frequency
+    (:func:`common.numerics.beam_theory.dominant_frequency`).
+    """
+    from common.io.scene import loads_scene
+    from common.numerics.beam_theory import beam_theory, dominant_frequency
+
+    text = run.get("scene") or next((run[r]["attrs"].get("scene") for r in solver_roles if run[r]["attrs"].get("scene")),
+                                    None)
+    if not text:
+        return {}
+    try:
+        scene = loads_scene(text)
+    except Exception:  # a scene this build cannot read: no beam metrics
+        return {}
+    if scene.dim != 3:
+        return {}
+    g, m, ld = scene.geometry, scene.material, scene.load
+    th = beam_theory(ld.kind, ld.magnitude, g.length, g.diameter, m.E, m.nu, m.rho)
+    role = "dem" if "dem" in solver_roles else (solver_roles[0] if solver_roles else None)
+    d = _role_data(run, role) if role else None
+    out = {"theory_u_mean": th["u_mean"], "theory_f0": th["f0"], "response": th["response"],
+           "u_mean": None, "f0": None}
+    if d is None:
+        return out
+    t = _array(d, "time")
+    if ld.kind == "torque":
+        y = _array(d, "free_end/rotation")
+    else:
+        disp = _array(d, "free_end/displacement")
+        y = None if disp is None else disp[:, 1 if ld.kind == "transverse" else 0]
+    if t is None or y is None:
+        return out
+    out["u_mean"] = float(np.mean(y))
+    out["f0"] = dominant_frequency(t, y)
+    return out
 
 
 def write_summary(run_dir, path=None) -> Path:

@@ -32,8 +32,8 @@ from common.io.units import parse_quantity
 MODELS = ("coupled", "dem", "cnem")
 WEIGHTS = ("constant", "linear", "cubic")
 FORCE_WEIGHTINGS = ("bond", "particle")
-LOAD_KINDS = ("packet", "step", "velocity", "none")
-GEOMETRIES = ("bar1d",)
+LOAD_KINDS = ("packet", "step", "transverse", "torque", "velocity", "none")
+GEOMETRIES = ("bar1d", "cylinder")
 PACKET_CLEARANCE = 3.5  # packet centre to bridging zone, in envelope widths: exp(-3.5^2) = 4.8e-6
 
 
@@ -68,9 +68,21 @@ class Material:
 
 @dataclass(frozen=True)
 class DEM:
-    """Discrete model. In 1D the chain spacing is ``2 * mean_radius``."""
+    """Discrete model. In 1D the chain spacing is ``2 * mean_radius``.
+
+    3D: spheres of radii mean_radius (1 +- dispersion) packed by the cooker with
+    ``seed``, bonded where the gap is below ``bond_gap`` times the mean radius, by
+    Euler-Bernoulli beams of modulus ``E_mu``, Poisson ratio ``nu_mu`` and radius
+    ``r_mu`` times the mean radius of the pair (paper Table 3 for silica).
+    """
 
     mean_radius: float = 5e-5  # m
+    dispersion: float = 0.25
+    seed: int = 0
+    bond_gap: float = 0.05
+    E_mu: float = 265e9  # Pa
+    nu_mu: float = 0.3
+    r_mu: float = 0.71
 
 
 @dataclass(frozen=True)
@@ -239,7 +251,9 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "geometry": {"kind": ("choice:" + ",".join(GEOMETRIES), ""), "length": ("length", ">0"),
                  "diameter": ("length", ">0")},
     "material": {"E": ("pressure", ">0"), "nu": ("dimensionless", "[0,0.5)"), "rho": ("density", ">0")},
-    "dem": {"mean_radius": ("length", ">0")},
+    "dem": {"mean_radius": ("length", ">0"), "dispersion": ("dimensionless", "[0,0.5)"), "seed": ("int", ">=0"),
+            "bond_gap": ("dimensionless", "[0,0.5)"), "E_mu": ("pressure", ">0"), "nu_mu": ("dimensionless", "[0,0.5)"),
+            "r_mu": ("dimensionless", "(0,2)")},
     "cnem": {"h": ("length", ">0")},
     "regions": {"dem_start": ("length", ">=0")},
     "coupling": {"weight": ("choice:" + ",".join(WEIGHTS), ""), "alpha": ("dimensionless", "(0,1)"),
@@ -256,7 +270,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "transport": {"timeout": ("time", ">0"), "handshake_timeout": ("time", ">0")},
 }
 _TOP = {"name", "description", "model", "dim"}
-_LOAD_MAGNITUDE_DIM = {"packet": "length", "step": "force", "velocity": "velocity", "none": "dimensionless"}
+_LOAD_MAGNITUDE_DIM = {"packet": "length", "step": "force", "transverse": "force", "torque": "torque",
+                       "velocity": "velocity", "none": "dimensionless"}
 
 
 def _check_range(fieldname: str, raw: object, v: float, rule: str) -> None:
@@ -331,8 +346,8 @@ def build_scene(raw: dict, text: str = "") -> Scene:
     if model not in MODELS:
         raise SceneError("model", model, "one of " + ", ".join(MODELS))
     dim = raw.get("dim", 1)
-    if dim not in (1,):
-        raise SceneError("dim", dim, "1 (3D scenes arrive with the 3D solvers)")
+    if dim not in (1, 3):
+        raise SceneError("dim", dim, "1 or 3")
 
     conv: dict[str, dict] = {}
     for section, keys in _SCHEMA.items():
@@ -399,6 +414,19 @@ def _check_consistency(s: Scene) -> None:
     """Cross-field rules (each error names one field)."""
     L = s.geometry.length
     r = 2 * s.dem.mean_radius
+    expected_geometry = "bar1d" if s.dim == 1 else "cylinder"
+    if s.geometry.kind != expected_geometry:
+        raise SceneError("geometry.kind", s.geometry.kind, f"{expected_geometry} for dim = {s.dim}")
+    if s.dim == 1 and s.load.kind in ("transverse", "torque"):
+        raise SceneError("load.kind", s.load.kind, "packet, step, velocity or none in 1D")
+    if s.dim == 3:
+        if s.model != "dem":
+            raise SceneError("model", s.model, "dem for 3D scenes (the 3D CNEM and the 3D coupling are not built yet)")
+        if s.load.kind == "packet":
+            raise SceneError("load.kind", s.load.kind, "step, transverse, torque, velocity or none in 3D")
+        if s.dem.mean_radius > s.geometry.diameter / 6:
+            raise SceneError("dem.mean_radius", s.dem.mean_radius,
+                             f"at most diameter/6 = {s.geometry.diameter / 6:g} m (three particles across the radius)")
     if s.model != "cnem" and r > L / 4:
         raise SceneError("dem.mean_radius", s.dem.mean_radius, f"at most length/8 = {L / 8:g} m")
     if s.model != "dem" and s.cnem.h > L / 4:

@@ -1,0 +1,59 @@
+"""Fixed-free beam theory for the validation scenes (VALIDATION.md), SI units.
+
+- tension: static U = F L / (E A); longitudinal modes f_n = (2n+1) c / (4 L), c = sqrt(E / rho)
+- bending: static U = F L^3 / (3 E I); f0 = (1.8751^2 / (2 pi)) sqrt(E I / (rho A L^4))
+- torsion: static theta = T L / (G J), G = E / (2 (1 + nu)); f0 = sqrt(G / rho) / (4 L)
+
+Under a step load the free end oscillates about the static value, so the
+time-mean of the response equals it.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def beam_theory(kind: str, magnitude: float, length: float, diameter: float, E: float, nu: float,
+                rho: float) -> dict:
+    """``u_mean`` (m, or rad for torsion), ``f0`` (Hz), ``f1``, ``f2`` (tension only) and the response's name."""
+    L, D = length, diameter
+    A = math.pi * D**2 / 4
+    I = math.pi * D**4 / 64
+    J = math.pi * D**4 / 32
+    G = E / (2 * (1 + nu))
+    c = math.sqrt(E / rho)
+    if kind in ("step", "velocity"):
+        out = {"u_mean": magnitude * L / (E * A) if kind == "step" else None, "f0": c / (4 * L),
+               "f1": 3 * c / (4 * L), "f2": 5 * c / (4 * L), "response": "axial displacement"}
+    elif kind == "transverse":
+        out = {"u_mean": magnitude * L**3 / (3 * E * I),
+               "f0": 1.8751**2 / (2 * math.pi) * math.sqrt(E * I / (rho * A * L**4)), "response": "transverse displacement"}
+    elif kind == "torque":
+        out = {"u_mean": magnitude * L / (G * J), "f0": math.sqrt(G / rho) / (4 * L), "response": "rotation"}
+    else:
+        out = {"u_mean": None, "f0": None, "response": None}
+    return out
+
+
+def dominant_frequency(t: np.ndarray, y: np.ndarray, pad: int = 16) -> float | None:
+    """Frequency (Hz) of the largest spectral peak of y(t) - mean, by a zero-padded FFT with a
+    Hann window and parabolic interpolation of the log-magnitude around the peak.
+
+    Needs a uniformly sampled record of a few periods at least; None if it is too short.
+    """
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if t.size < 16 or not np.all(np.isfinite(y)):
+        return None
+    dt = float(np.median(np.diff(t)))
+    yy = (y - y.mean()) * np.hanning(y.size)
+    n = int(2 ** math.ceil(math.log2(y.size * pad)))
+    spec = np.abs(np.fft.rfft(yy, n))
+    spec[0] = 0.0
+    k = int(np.argmax(spec))
+    if k <= 0 or k >= spec.size - 1 or spec[k] == 0:
+        return None
+    a, b, c = np.log(spec[k - 1] + 1e-300), np.log(spec[k]), np.log(spec[k + 1] + 1e-300)
+    shift = 0.5 * (a - c) / (a - 2 * b + c) if (a - 2 * b + c) != 0 else 0.0
+    return float((k + shift) / (n * dt))
