@@ -6,6 +6,7 @@
     bdcouple report RUN [--json]
     bdcouple index RUN                                   run.h5 for processes started by hand
     bdcouple study weights
+    bdcouple verify [dem|cnem]                           long verification runs (pytest -m slow)
     bdcouple bench transport
 
 The participant commands are found by name through the
@@ -99,6 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("what", choices=["weights", "packets"])
     st.add_argument("--out", type=Path, default=None, help="study folder (default: studies/<what>-<time>)")
     st.add_argument("--progress", action="store_true", help="show each run's progress bar")
+
+    vf = sub.add_parser("verify", help="the long verification runs (pytest -m slow), kept out of the default tests")
+    vf.add_argument("what", nargs="?", default="all", help="all, or a keyword selecting tests (e.g. dem, cnem)")
+    vf.add_argument("--tests", type=Path, default=None, help="the tests folder (default: ./tests)")
 
     b = sub.add_parser("bench", help="benchmarks (ratios measured in one run)")
     b.add_argument("what", choices=["transport"])
@@ -197,6 +202,18 @@ def _cmd_study(a) -> int:
     return 0
 
 
+def _cmd_verify(a) -> int:
+    import subprocess
+
+    tests = a.tests if a.tests is not None else Path("tests")
+    if not tests.is_dir():
+        raise BdcoupleError(f"no tests folder at {tests}: run from a source checkout or pass --tests")
+    cmd = [sys.executable, "-m", "pytest", str(tests), "-m", "slow", "-o", "addopts=", "-s", "-v"]
+    if a.what != "all":
+        cmd += ["-k", a.what]
+    return subprocess.call(cmd)
+
+
 def _cmd_bench(a) -> int:
     from common.transport.bench import bench_transport, format_table
 
@@ -210,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     role = a.command if a.command in ("dem", "cnem", "interface") else None
     _setup_logging(a.log_level, role)
     handlers = {"run": _cmd_run, "scenes": _cmd_scenes, "check": _cmd_check, "report": _cmd_report,
-                "bench": _cmd_bench, "study": _cmd_study, "index": _cmd_index, "dem": _cmd_participant, "cnem": _cmd_participant,
+                "bench": _cmd_bench, "study": _cmd_study, "index": _cmd_index, "verify": _cmd_verify, "dem": _cmd_participant, "cnem": _cmd_participant,
                 "interface": _cmd_participant}
     try:
         return handlers[a.command](a)
