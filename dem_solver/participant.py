@@ -10,7 +10,10 @@ def build_engine(scene):
     if scene.dim == 1:
         from dem_solver.chain1d import build_chain
         return build_chain(scene)
-    raise SceneError("dim", scene.dim, "1 (the 3D DEM is not built yet)")
+    if scene.dim == 3:
+        from dem_solver.beam3d import build_beam
+        return build_beam(scene, progress=False)
+    raise SceneError("dim", scene.dim, "1 or 3")
 
 
 def main(args: ParticipantArgs) -> None:

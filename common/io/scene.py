@@ -79,7 +79,7 @@ class DEM:
     mean_radius: float = 5e-5  # m
     dispersion: float = 0.25
     seed: int = 0
-    bond_gap: float = 0.05
+    bond_gap: float = 0.01
     E_mu: float = 265e9  # Pa
     nu_mu: float = 0.3
     r_mu: float = 0.71
@@ -420,8 +420,8 @@ def _check_consistency(s: Scene) -> None:
     if s.dim == 1 and s.load.kind in ("transverse", "torque"):
         raise SceneError("load.kind", s.load.kind, "packet, step, velocity or none in 1D")
     if s.dim == 3:
-        if s.model != "dem":
-            raise SceneError("model", s.model, "dem for 3D scenes (the 3D CNEM and the 3D coupling are not built yet)")
+        if s.model == "coupled":
+            raise SceneError("model", s.model, "dem or cnem for 3D scenes (the 3D coupling is not built yet)")
         if s.load.kind == "packet":
             raise SceneError("load.kind", s.load.kind, "step, transverse, torque, velocity or none in 3D")
         if s.dem.mean_radius > s.geometry.diameter / 6:

@@ -1,0 +1,837 @@
+"""The DEM "cooker": dense random sphere packings of a solid, seeded, cached, with their bond pairs.
+
+Algorithm (PHYSICS.md section 1, "Packing (cooker)")
+-----------------------------------------------------
+1. **Radii.** ``n`` radii uniform in ``Rm (1 - d, 1 + d)`` (d = ``dispersion``),
+   scaled by one common factor so that ``sum 4/3 pi R^3 = target_compactness
+   * V``. With ``mean_radius`` given, ``n = round(phi V / (4/3 pi Rm^3
+   (1 + d^2)))`` (E[R^3] of the uniform law is Rm^3 (1 + d^2)).
+2. **Insertion.** Random sequential addition at low density: the radii are
+   shrunk by ``s0 = (phi0 / phi)^(1/3)`` (phi0 = 0.2) and uniform random
+   centres (``numpy.random.default_rng(seed)``) are accepted when the sphere
+   fits inside the solid (``-signed_distance >= s0 R``) and overlaps no
+   accepted sphere (cell grid).
+3. **Growth compaction.** A damped repulsive-contact DEM run in which every
+   radius is ``s R_i`` with ``s`` growing from ``s0`` to 1: frictionless
+   linear springs ``f = k delta n`` on sphere-sphere overlaps and on
+   sphere-wall overlaps (the solid's surfaces, :mod:`dem_solver.geometry`),
+   unit masses, FIRE damping (Bitzek et al., PRL 97 (2006) 170201; the
+   semi-implicit "FIRE 2.0" variant of Guénolé et al., Comput. Mater. Sci.
+   173 (2020) 109584). The growth step adapts (between ``DS_MIN`` and
+   ``DS_MAX`` per step) so that the mean overlap stays near
+   ``OVERLAP_TARGET``: a slow compression, and frictionless spheres
+   compressed slowly jam isostatically (Z = 6) at random close packing.
+4. **Relaxation** at fixed radii with FIRE until max |f| < ``FORCE_TOL`` k Rm.
+5. **Decompression to jamming.** If the relaxed mean contact overlap is above
+   ``overlap_limit`` (the target compactness is beyond this sample's jamming
+   point), every radius is scaled down by one factor (secant steps on the
+   mean overlap, a relaxation after each) until it is below. This matters
+   for small samples: the layer of spheres along a wall is looser than the
+   bulk, so a few thousand spheres jam near 0.61-0.62 overall and holding
+   them at 0.63 over-compresses the interior (measured at 3000 spheres:
+   interior Z 7.1, overlaps up to 0.07 Rm). ``overlap_limit=None`` keeps
+   the exact target instead.
+6. **Bonds.** Pairs whose gap ``|x_j - x_i| - R_i - R_j`` is below
+   ``bond_gap * Rm`` (overlapping pairs included).
+
+Measured (2-core reference machine, box, dispersion 0.25, bond gap 1e-2 Rm;
+"interior" = centres deeper than 3 Rm)::
+
+    n       compactness  Z all  Z interior  max|F - I/3| interior  max overlap  time
+    3000    0.613        5.78   6.46        0.004                  0.013 Rm     3 s
+    10^4    0.622        6.06   6.48        0.001                  0.019 Rm     13 s
+    10^5    0.629        6.15   6.35        0.001                  0.004 Rm     88 s
+
+The interior coordination is 5.9-6.1 with a bond gap of 1e-3 Rm, 7.1-7.2 with
+5e-2 Rm; about 0.4 % of the spheres (rattlers) get no bond. A cache hit
+takes 0.03 s at 10^4 spheres.
+
+Everything dynamic runs in units of the mean radius (length) and of
+``sqrt(m / k)`` (time); the dynamics is only a means to the geometry, so
+masses and stiffness are 1. Contact detection: a Verlet list (skin
+``0.3 Rm``) built by a cell grid, rebuilt when twice the largest displacement
+plus the radius growth since the last build exceeds the skin; wall contacts
+are found at the same rebuilds.
+
+Determinism: the kernels are serial numba loops in a fixed order (no
+parallel reductions), the pair list is ordered by particle then cell, the
+random numbers come from one ``default_rng(seed)`` stream: the same seed
+gives a bit-identical packing on the same platform and library versions.
+
+Cache: ``<cache_dir>/packing-<hash>.npz`` with the hash of every input (the
+domain's :meth:`~dem_solver.geometry.Solid.describe`, counts, dispersion,
+seed, target, overlap limit, :data:`CODE_VERSION`); ``cache_dir`` defaults to
+``$BDCOUPLE_CACHE`` or ``~/.cache/bdcouple/packings``. Bonds are not part of
+the key: they are recomputed from the cached positions (cheap, exact), so
+one cached packing serves every ``bond_gap``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numba
+import numpy as np
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from common.errors import SolverError
+from dem_solver.geometry import Solid, scale_surface_rows, surface_distance
+
+log = logging.getLogger(__name__)
+
+#: bump when the algorithm or its constants change: it is part of the cache key
+CODE_VERSION = "packing-1"
+
+_JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+
+# numerical constants of the cooker (normalised units: length Rm, time sqrt(m/k))
+PHI_INSERT = 0.2          # compactness of the random insertion
+SKIN = 0.3                # Verlet skin, Rm
+DT_START, DT_MAX, DT_MIN = 0.05, 0.25, 0.002   # FIRE time steps; contact omega^2 <= 2 k Z / m ~ 28 -> dt < 0.38
+FIRE_NDELAY, FIRE_FINC, FIRE_FDEC, FIRE_ALPHA0, FIRE_FALPHA = 5, 1.1, 0.5, 0.1, 0.99
+DS_MAX, DS_MIN = 2e-4, 2e-6   # radius growth per step (fraction of the final radius)
+OVERLAP_TARGET = 5e-3     # mean overlap the growth rate is adapted to, Rm
+FORCE_TOL = 1e-4          # relaxation: max residual force, k Rm (5 % of a contact force at the overlap limit)
+FORCE_TOL_COARSE = 1e-3   # first relaxation, only to measure the overlaps before a decompression
+MAX_RELAX_STEPS = 200_000
+MAX_DECOMPRESS = 8        # secant rounds of the decompression
+CHUNK = 500               # kernel steps between progress updates
+
+# reasons returned by the run kernel
+_STEPS_DONE, _REBUILD, _GROWN, _CONVERGED = 0, 1, 2, 3
+
+
+# ---------------------------------------------------------------------- kernels (arrays and scalars only)
+@numba.njit(**_JIT)
+def contact_forces(x, rad, pairs, wall_p, wall_s, rows, k, f, stats):
+    """Repulsive linear-spring contact forces (sphere-sphere and sphere-wall), summed into ``f``.
+
+    Parameters
+    ----------
+    x : (n, 3) centres; rad : (n,) radii (any consistent length unit)
+    pairs : (m, 2) int64 candidate pairs; wall_p, wall_s : (w,) int64
+        candidate (particle, surface row) wall contacts; rows : surface rows
+    k : contact stiffness (force per length)
+    f : (n, 3) output, overwritten: ``f_i = sum k delta n`` with delta =
+        R_i + R_j - |x_j - x_i| > 0 (resp. R_i - d_wall) and n pushing i away
+    stats : (6,) output: contacts, sum of overlaps, max pair overlap, max wall
+        overlap, elastic energy sum k delta^2 / 2, unused
+    """
+    n = x.shape[0]
+    for i in range(n):
+        f[i, 0] = 0.0
+        f[i, 1] = 0.0
+        f[i, 2] = 0.0
+    nc = 0
+    sum_ov = 0.0
+    max_pair = 0.0
+    max_wall = 0.0
+    energy = 0.0
+    for b in range(pairs.shape[0]):
+        i = pairs[b, 0]
+        j = pairs[b, 1]
+        dx = x[j, 0] - x[i, 0]
+        dy = x[j, 1] - x[i, 1]
+        dz = x[j, 2] - x[i, 2]
+        rr = rad[i] + rad[j]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < rr * rr and d2 > 0.0:
+            d = math.sqrt(d2)
+            ov = rr - d
+            fn = k * ov / d
+            f[i, 0] -= fn * dx
+            f[i, 1] -= fn * dy
+            f[i, 2] -= fn * dz
+            f[j, 0] += fn * dx
+            f[j, 1] += fn * dy
+            f[j, 2] += fn * dz
+            nc += 1
+            sum_ov += ov
+            energy += 0.5 * k * ov * ov
+            if ov > max_pair:
+                max_pair = ov
+    for w in range(wall_p.shape[0]):
+        i = wall_p[w]
+        d, nx, ny, nz = surface_distance(rows[wall_s[w]], x[i, 0], x[i, 1], x[i, 2])
+        ov = rad[i] - d
+        if ov > 0.0:
+            fn = k * ov
+            f[i, 0] += fn * nx
+            f[i, 1] += fn * ny
+            f[i, 2] += fn * nz
+            nc += 1
+            sum_ov += ov
+            energy += 0.5 * k * ov * ov
+            if ov > max_wall:
+                max_wall = ov
+    stats[0] = nc
+    stats[1] = sum_ov
+    stats[2] = max_pair
+    stats[3] = max_wall
+    stats[4] = energy
+
+
+def contact_forces_reference(x: np.ndarray, rad: np.ndarray, domain: Solid, k: float = 1.0) -> np.ndarray:
+    """Plain numpy reference of :func:`contact_forces`: all pairs by brute force, walls from the solid.
+
+    O(n^2) memory: for checks on small inputs (tens to hundreds of spheres).
+    """
+    x = np.asarray(x, dtype=float)
+    rad = np.asarray(rad, dtype=float)
+    dx = x[None, :, :] - x[:, None, :]                       # dx[i, j] = x_j - x_i
+    d = np.linalg.norm(dx, axis=2)
+    ov = rad[:, None] + rad[None, :] - d
+    np.fill_diagonal(ov, 0.0)
+    touching = ov > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit = np.where(touching[:, :, None], dx / d[:, :, None], 0.0)
+    f = -np.sum(np.where(touching, k * ov, 0.0)[:, :, None] * unit, axis=1)
+    p, _, dw, nw = domain.wall_contacts(x, rad)
+    np.add.at(f, p, (k * (rad[p] - dw))[:, None] * nw)
+    return f
+
+
+@numba.njit(**_JIT)
+def _cell_index(x, lo, inv_cell, dims):
+    n = x.shape[0]
+    cell = np.empty(n, np.int64)
+    for i in range(n):
+        c = np.empty(3, np.int64)
+        for a in range(3):
+            t = int(math.floor((x[i, a] - lo[a]) * inv_cell))
+            c[a] = min(max(t, 0), dims[a] - 1)
+        cell[i] = (c[0] * dims[1] + c[1]) * dims[2] + c[2]
+    return cell
+
+
+@numba.njit(**_JIT)
+def build_pairs(x, reach, lo, cell_size, dims, pairs_out):
+    """Pairs (i < j) with ``|x_j - x_i| < reach_i + reach_j``, by a cell grid (cells >= 2 max reach).
+
+    Ordered by i, then by neighbour cell, then by j: deterministic. Writes at
+    most ``len(pairs_out)`` pairs and returns the total count (call again
+    with a larger buffer when it exceeds the capacity).
+    """
+    n = x.shape[0]
+    inv = 1.0 / cell_size
+    cell = _cell_index(x, lo, inv, dims)
+    ncell = dims[0] * dims[1] * dims[2]
+    start = np.zeros(ncell + 1, np.int64)
+    for i in range(n):
+        start[cell[i] + 1] += 1
+    for c in range(ncell):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):                       # stable counting sort: ascending i inside a cell
+        order[fill[cell[i]]] = i
+        fill[cell[i]] += 1
+    cap = pairs_out.shape[0]
+    count = 0
+    for i in range(n):
+        c = cell[i]
+        cz = c % dims[2]
+        cy = (c // dims[2]) % dims[1]
+        cx = c // (dims[1] * dims[2])
+        for ax in range(max(cx - 1, 0), min(cx + 2, dims[0])):
+            for ay in range(max(cy - 1, 0), min(cy + 2, dims[1])):
+                for az in range(max(cz - 1, 0), min(cz + 2, dims[2])):
+                    cc = (ax * dims[1] + ay) * dims[2] + az
+                    for t in range(start[cc], start[cc + 1]):
+                        j = order[t]
+                        if j <= i:
+                            continue
+                        dx = x[j, 0] - x[i, 0]
+                        dy = x[j, 1] - x[i, 1]
+                        dz = x[j, 2] - x[i, 2]
+                        rr = reach[i] + reach[j]
+                        if dx * dx + dy * dy + dz * dz < rr * rr:
+                            if count < cap:
+                                pairs_out[count, 0] = i
+                                pairs_out[count, 1] = j
+                            count += 1
+    return count
+
+
+@numba.njit(**_JIT)
+def _insert_rsa(cand, depth, rad, placed, x, lo, cell_size, dims, head, nxt):
+    """Random sequential addition: accept candidates in order while spheres remain to place.
+
+    cand (c, 3) candidate centres, depth (c,) their distance inside the solid,
+    rad (n,) radii in placement order, x (n, 3) output; head/nxt: the cell
+    grid's linked lists (head[cell] = last particle, nxt[particle] = previous).
+    Returns (placed, candidates used).
+    """
+    n = rad.shape[0]
+    inv = 1.0 / cell_size
+    rmax = 0.0
+    for i in range(n):
+        rmax = max(rmax, rad[i])
+    used = 0
+    for t in range(cand.shape[0]):
+        if placed >= n:
+            break
+        used = t + 1
+        ri = rad[placed]
+        if depth[t] < ri:
+            continue
+        c0 = min(max(int(math.floor((cand[t, 0] - lo[0]) * inv)), 0), dims[0] - 1)
+        c1 = min(max(int(math.floor((cand[t, 1] - lo[1]) * inv)), 0), dims[1] - 1)
+        c2 = min(max(int(math.floor((cand[t, 2] - lo[2]) * inv)), 0), dims[2] - 1)
+        ok = True
+        for a0 in range(max(c0 - 1, 0), min(c0 + 2, dims[0])):
+            for a1 in range(max(c1 - 1, 0), min(c1 + 2, dims[1])):
+                for a2 in range(max(c2 - 1, 0), min(c2 + 2, dims[2])):
+                    j = head[(a0 * dims[1] + a1) * dims[2] + a2]
+                    while j >= 0:
+                        dx = x[j, 0] - cand[t, 0]
+                        dy = x[j, 1] - cand[t, 1]
+                        dz = x[j, 2] - cand[t, 2]
+                        rr = rad[j] + ri
+                        if dx * dx + dy * dy + dz * dz < rr * rr:
+                            ok = False
+                            break
+                        j = nxt[j]
+                    if not ok:
+                        break
+                if not ok:
+                    break
+            if not ok:
+                break
+        if ok:
+            x[placed, 0] = cand[t, 0]
+            x[placed, 1] = cand[t, 1]
+            x[placed, 2] = cand[t, 2]
+            cc = (c0 * dims[1] + c1) * dims[2] + c2
+            nxt[placed] = head[cc]
+            head[cc] = placed
+            placed += 1
+    return placed, used
+
+
+@numba.njit(**_JIT)
+def run_fire(x, v, f, rf, pairs, wall_p, wall_s, rows, x_build, state, params, stats, max_steps, grow):
+    """Damped (FIRE) contact dynamics with optional radius growth, until a stop condition.
+
+    Arrays (normalised units, unit masses and stiffness): x, v, f (n, 3)
+    positions, velocities, forces (f and stats are those of the last force
+    evaluation, at the returned x when the reason is 3);
+    rf (n,) final radii (current radii are ``s rf``); x_build (n, 3)
+    positions at the last neighbour-list build.
+
+    state (8,) in/out: s, ds, dt, alpha, n_positive, s_build, steps, unused.
+    params (8,): skin, overlap_target, ds_max, ds_min, force_tol, dt_max, dt_min, unused.
+    stats (6,): as :func:`contact_forces`, plus stats[5] = max |f|.
+
+    Returns the reason: 0 max_steps done, 1 the neighbour list must be
+    rebuilt, 2 growth reached s = 1 (grow mode), 3 max |f| < force_tol
+    (relax mode).
+    """
+    n = x.shape[0]
+    s, ds, dt, alpha = state[0], state[1], state[2], state[3]
+    npos = int(state[4])
+    s_build = state[5]
+    skin, ov_target, ds_max, ds_min, ftol, dt_max, dt_min = (params[0], params[1], params[2], params[3],
+                                                             params[4], params[5], params[6])
+    rmax = 0.0
+    for i in range(n):
+        rmax = max(rmax, rf[i])
+    rad = np.empty(n)
+    reason = 0
+    for step in range(max_steps):
+        for i in range(n):
+            rad[i] = s * rf[i]
+        contact_forces(x, rad, pairs, wall_p, wall_s, rows, 1.0, f, stats)
+        fmax2 = 0.0
+        p_fv = 0.0
+        fn2 = 0.0
+        for i in range(n):
+            a = f[i, 0] * f[i, 0] + f[i, 1] * f[i, 1] + f[i, 2] * f[i, 2]
+            fn2 += a
+            fmax2 = max(fmax2, a)
+            p_fv += f[i, 0] * v[i, 0] + f[i, 1] * v[i, 1] + f[i, 2] * v[i, 2]
+        stats[5] = math.sqrt(fmax2)
+        if not grow and stats[5] < ftol:
+            reason = 3
+            break
+        # FIRE 2.0 (semi-implicit Euler)
+        if p_fv > 0.0:
+            npos += 1
+            if npos > FIRE_NDELAY:
+                dt = min(dt * FIRE_FINC, dt_max)
+                alpha *= FIRE_FALPHA
+        else:
+            npos = 0
+            dt = max(dt * FIRE_FDEC, dt_min)
+            alpha = FIRE_ALPHA0
+            for i in range(n):
+                for a in range(3):
+                    x[i, a] -= 0.5 * dt * v[i, a]
+                    v[i, a] = 0.0
+        for i in range(n):
+            for a in range(3):
+                v[i, a] += dt * f[i, a]
+        vn2 = 0.0
+        for i in range(n):
+            vn2 += v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
+        if fn2 > 0.0:
+            mix = alpha * math.sqrt(vn2 / fn2)
+            for i in range(n):
+                for a in range(3):
+                    v[i, a] = (1.0 - alpha) * v[i, a] + mix * f[i, a]
+        for i in range(n):
+            for a in range(3):
+                x[i, a] += dt * v[i, a]
+        # growth, keeping the mean overlap near its target
+        if grow:
+            nc = stats[0]
+            mean_ov = stats[1] / nc if nc > 0 else 0.0
+            if mean_ov > ov_target:
+                ds = max(ds * 0.95, ds_min)
+            else:
+                ds = min(ds * 1.05, ds_max)
+            s = min(s + ds, 1.0)
+        state[6] += 1.0
+        # Verlet-list validity
+        dmax2 = 0.0
+        for i in range(n):
+            ex = x[i, 0] - x_build[i, 0]
+            ey = x[i, 1] - x_build[i, 1]
+            ez = x[i, 2] - x_build[i, 2]
+            dmax2 = max(dmax2, ex * ex + ey * ey + ez * ez)
+        if 2.0 * math.sqrt(dmax2) + 2.0 * (s - s_build) * rmax > skin:
+            reason = 1
+            break
+        if grow and s >= 1.0:
+            reason = 2
+            break
+    state[0], state[1], state[2], state[3], state[4] = s, ds, dt, alpha, npos
+    return reason
+
+
+# ---------------------------------------------------------------------- result
+@dataclass
+class Packing:
+    """A dense random packing of spheres in a solid (SI units).
+
+    Attributes
+    ----------
+    positions : (n, 3) float64, sphere centres, m
+    radii : (n,) float64, sphere radii, m
+    domain_volume : float, volume of the solid, m^3
+    compactness : float, sum 4/3 pi R^3 / domain_volume (overlaps not subtracted)
+    bond_pairs : (m, 2) int64, i < j, pairs with gap |x_j - x_i| - R_i - R_j
+        below ``bond_gap * mean_radius`` (lexicographic order)
+    bond_gap : float, that tolerance, as a fraction of the mean radius
+    mean_coordination : float, 2 m / n (every particle, walls included)
+    fabric : (3, 3) float64, (1/m) sum n (x) n over the bonds (unit branch vectors)
+    fabric_error : float, max |fabric - I/3|
+    depth : (n,) float64, distance of each centre inside the solid (a lower
+        bound for combined solids: ``-signed_distance``), m
+    max_overlap : float, largest sphere-sphere or sphere-wall overlap / mean radius
+    domain : str, the solid's :meth:`~dem_solver.geometry.Solid.describe`
+    seed : int
+    info : dict, run statistics (steps, neighbour-list builds, wall time, from_cache)
+    """
+
+    positions: np.ndarray
+    radii: np.ndarray
+    domain_volume: float
+    compactness: float
+    bond_pairs: np.ndarray
+    bond_gap: float
+    mean_coordination: float
+    fabric: np.ndarray
+    fabric_error: float
+    depth: np.ndarray
+    max_overlap: float
+    domain: str
+    seed: int
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return self.positions.shape[0]
+
+    @property
+    def mean_radius(self) -> float:
+        """Mean radius, m."""
+        return float(np.mean(self.radii))
+
+    @property
+    def pairs(self) -> np.ndarray:
+        """Alias of :attr:`bond_pairs`."""
+        return self.bond_pairs
+
+    @property
+    def bond_counts(self) -> np.ndarray:
+        """(n,) int64, number of bonds of each particle (0 for rattlers)."""
+        return np.bincount(self.bond_pairs.ravel(), minlength=self.n)
+
+    def interior(self, margin: float) -> np.ndarray:
+        """(n,) bool: centres deeper than ``margin`` (m) inside the solid."""
+        return self.depth > margin
+
+    def coordination(self, mask: np.ndarray | None = None) -> float:
+        """Mean number of bonds per particle over the masked particles (all their bonds count)."""
+        if mask is None:
+            return self.mean_coordination
+        return float(np.mean(self.bond_counts[mask])) if np.any(mask) else float("nan")
+
+    def fabric_tensor(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """(1/m') sum n (x) n over the m' bonds with at least one end in ``mask`` (all bonds if None)."""
+        return fabric_tensor(self.positions, self.bond_pairs, mask)
+
+
+def find_bonds(positions: np.ndarray, radii: np.ndarray, gap: float) -> np.ndarray:
+    """(m, 2) int64 pairs i < j with ``|x_j - x_i| - R_i - R_j < gap`` (m), lexicographically sorted."""
+    x = np.asarray(positions, dtype=float)
+    r = np.asarray(radii, dtype=float)
+    if len(x) < 2:
+        return np.zeros((0, 2), np.int64)
+    cand = cKDTree(x).query_pairs(2.0 * float(r.max()) + gap, output_type="ndarray").astype(np.int64)
+    cand.sort(axis=1)
+    d = np.linalg.norm(x[cand[:, 1]] - x[cand[:, 0]], axis=1)
+    pairs = cand[d - r[cand[:, 0]] - r[cand[:, 1]] < gap]
+    return np.ascontiguousarray(pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))])
+
+
+def fabric_tensor(positions: np.ndarray, pairs: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Fabric tensor F = (1/m) sum n (x) n of the unit branch vectors n of the pairs (with an end in mask)."""
+    if mask is not None:
+        pairs = pairs[mask[pairs[:, 0]] | mask[pairs[:, 1]]]
+    if len(pairs) == 0:
+        return np.full((3, 3), np.nan)
+    b = positions[pairs[:, 1]] - positions[pairs[:, 0]]
+    nv = b / np.linalg.norm(b, axis=1)[:, None]
+    return nv.T @ nv / len(nv)
+
+
+def max_overlap(positions: np.ndarray, radii: np.ndarray, domain: Solid) -> float:
+    """Largest sphere-sphere or sphere-wall overlap, m (0 if none)."""
+    x = np.asarray(positions, dtype=float)
+    r = np.asarray(radii, dtype=float)
+    worst = 0.0
+    if len(x) > 1:
+        cand = cKDTree(x).query_pairs(2.0 * float(r.max()), output_type="ndarray")
+        if len(cand):
+            ov = r[cand[:, 0]] + r[cand[:, 1]] - np.linalg.norm(x[cand[:, 1]] - x[cand[:, 0]], axis=1)
+            worst = max(worst, float(ov.max()))
+    p, _, d, _ = domain.wall_contacts(x, r)
+    if len(d):
+        worst = max(worst, float(np.max(r[p] - d)))
+    return max(worst, 0.0)
+
+
+# ---------------------------------------------------------------------- the cooker
+def default_cache_dir() -> Path:
+    """``$BDCOUPLE_CACHE`` if set, else ``~/.cache/bdcouple/packings``."""
+    env = os.environ.get("BDCOUPLE_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "bdcouple" / "packings"
+
+
+def cache_key(domain: Solid, n_particles: int | None, mean_radius: float | None, dispersion: float, seed: int,
+              target_compactness: float, overlap_limit: float | None) -> tuple[dict, str]:
+    """The cache key (every input of the packing, and :data:`CODE_VERSION`) and its hash (20 hex digits)."""
+    key = {"code": CODE_VERSION, "domain": domain.describe(), "n_particles": n_particles,
+           "mean_radius": None if mean_radius is None else repr(float(mean_radius)),
+           "dispersion": repr(float(dispersion)), "seed": int(seed),
+           "target_compactness": repr(float(target_compactness)),
+           "overlap_limit": None if overlap_limit is None else repr(float(overlap_limit))}
+    return key, hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def _check_inputs(domain, n_particles, mean_radius, dispersion, seed, target_compactness, bond_gap,
+                  overlap_limit) -> None:
+    if not isinstance(domain, Solid):
+        raise TypeError(f"domain must be a dem_solver.geometry.Solid, got {type(domain).__name__}")
+    if (n_particles is None) == (mean_radius is None):
+        raise ValueError("give exactly one of n_particles and mean_radius")
+    if n_particles is not None and (isinstance(n_particles, bool) or not isinstance(n_particles, (int, np.integer))
+                                    or n_particles < 2):
+        raise ValueError(f"n_particles must be an integer >= 2, got {n_particles!r}")
+    if mean_radius is not None and not (np.isfinite(mean_radius) and mean_radius > 0):
+        raise ValueError(f"mean_radius must be > 0 (m), got {mean_radius!r}")
+    if not (0.0 <= dispersion < 1.0):
+        raise ValueError(f"dispersion must be in [0, 1), got {dispersion!r}")
+    if not (0.0 < target_compactness <= 0.7):
+        raise ValueError(f"target_compactness must be in (0, 0.7] (random packings jam near 0.64), "
+                         f"got {target_compactness!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    if not (np.isfinite(bond_gap) and bond_gap >= 0):
+        raise ValueError(f"bond_gap must be >= 0 (fraction of the mean radius), got {bond_gap!r}")
+    if overlap_limit is not None and not (np.isfinite(overlap_limit) and overlap_limit > 0):
+        raise ValueError(f"overlap_limit must be > 0 (fraction of the mean radius) or None, got {overlap_limit!r}")
+
+
+def _draw_radii(rng: np.random.Generator, volume: float, n_particles: int | None, mean_radius: float | None,
+                dispersion: float, phi: float) -> np.ndarray:
+    """Radii (m) uniform in Rm (1 +- d), scaled so that sum 4/3 pi R^3 = phi V exactly."""
+    if n_particles is None:
+        n_particles = int(round(phi * volume / (4.0 / 3.0 * math.pi * mean_radius**3 * (1.0 + dispersion**2))))
+        if n_particles < 2:
+            raise ValueError(f"mean_radius = {mean_radius!r} m gives {n_particles} particle(s) in this domain")
+    r = 1.0 + dispersion * rng.uniform(-1.0, 1.0, n_particles)
+    return r * (phi * volume / (4.0 / 3.0 * math.pi * np.sum(r**3))) ** (1.0 / 3.0)
+
+
+def _grid(lo: np.ndarray, hi: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    lo = lo - cell
+    dims = np.maximum(np.ceil((hi + cell - lo) / cell).astype(np.int64), 1)
+    return np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(dims, dtype=np.int64)
+
+
+def _insert(rng: np.random.Generator, domain: Solid, rf: np.ndarray, scale: float, s0: float) -> np.ndarray:
+    """Random sequential addition of spheres of radii s0 rf (normalised units, length = scale m)."""
+    n = len(rf)
+    lo, hi = (b / scale for b in domain.bounds)
+    rad = s0 * rf
+    glo, dims = _grid(lo, hi, 2.0 * float(rad.max()))
+    if np.prod(dims) > 50 * n + 10**6:
+        raise SolverError(f"the domain's bounding box is too large for {n} particles (cell grid {dims})")
+    head = np.full(int(np.prod(dims)), -1, np.int64)
+    nxt = np.full(n, -1, np.int64)
+    x = np.zeros((n, 3))
+    placed = 0
+    batch = max(4 * n, 1024)
+    for _ in range(200):
+        cand = lo + (hi - lo) * rng.uniform(0.0, 1.0, (batch, 3))
+        depth = -domain.signed_distance(cand * scale) / scale
+        keep = depth > float(rad.min())
+        placed, _ = _insert_rsa(np.ascontiguousarray(cand[keep]), np.ascontiguousarray(depth[keep]), rad, placed,
+                                    x, glo, 2.0 * float(rad.max()), dims, head, nxt)
+        if placed == n:
+            return x
+    raise SolverError(f"random insertion placed only {placed} of {n} spheres at compactness {PHI_INSERT}: "
+                      "the domain is too thin for these radii")
+
+
+class _Lists:
+    """Neighbour pairs and wall contacts, rebuilt by the cooker when the skin is used up."""
+
+    def __init__(self, domain: Solid, scale: float, n: int):
+        self.domain = domain
+        self.scale = scale
+        self.rows_si = np.ascontiguousarray(domain.surface_rows())
+        self.rows = np.ascontiguousarray(scale_surface_rows(self.rows_si, 1.0 / scale))
+        self.buf = np.empty((8 * n + 16, 2), np.int64)
+        self.builds = 0
+
+    def build(self, x: np.ndarray, rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        reach = rad + 0.5 * SKIN
+        lo, hi = x.min(axis=0), x.max(axis=0)
+        glo, dims = _grid(lo, hi, 2.0 * float(reach.max()))
+        while True:
+            m = build_pairs(x, reach, glo, 2.0 * float(reach.max()), dims, self.buf)
+            if m <= len(self.buf):
+                break
+            self.buf = np.empty((int(1.25 * m), 2), np.int64)
+        wp, ws, _, _ = self.domain.wall_contacts(x * self.scale, reach * self.scale, rows=self.rows_si)
+        self.builds += 1
+        return self.buf[:m], np.ascontiguousarray(wp), np.ascontiguousarray(ws)
+
+
+
+
+def _compact(x: np.ndarray, rf: np.ndarray, lists: _Lists, s0: float, target: float, overlap_limit: float | None,
+             bar) -> dict:
+    """Growth from s0 to 1, relaxation, then decompression to ``overlap_limit`` (normalised units).
+
+    Modifies x in place; returns statistics, with ``s`` the final radius factor.
+    """
+    n = len(x)
+    v = np.zeros((n, 3))
+    f = np.zeros((n, 3))
+    state = np.array([s0, DS_MAX, DT_START, FIRE_ALPHA0, 0.0, s0, 0.0, 0.0])
+    params = np.array([SKIN, OVERLAP_TARGET, DS_MAX, DS_MIN, FORCE_TOL, DT_MAX, DT_MIN, 0.0])
+    stats = np.zeros(6)
+    phi_span = 1.0 - s0**3
+    lists_now = {}
+
+    def rebuild() -> None:
+        lists_now["pairs"], lists_now["wp"], lists_now["ws"] = lists.build(x, state[0] * rf)
+        lists_now["x_build"] = x.copy()
+        state[5] = state[0]
+
+    def run(max_steps: int, grow: bool) -> int:
+        return run_fire(x, v, f, rf, lists_now["pairs"], lists_now["wp"], lists_now["ws"], lists.rows,
+                        lists_now["x_build"], state, params, stats, max_steps, grow)
+
+    def show(value: float, text: str) -> None:
+        value = int(value)
+        if value > bar.n:
+            bar.update(value - bar.n)          # tqdm throttles the redraws (mininterval)
+        bar.set_postfix_str(text, refresh=False)
+
+    def mean_overlap() -> float:
+        return float(stats[1] / stats[0]) if stats[0] > 0 else 0.0
+
+    def relax(lo: float, hi: float, tol: float) -> bool:
+        """FIRE at fixed radii until max |f| < tol; progress from lo to hi (log of the residual)."""
+        params[4] = tol
+        steps0 = state[6]
+        f0 = None
+        while state[6] - steps0 < MAX_RELAX_STEPS:
+            reason = run(CHUNK, False)
+            f0 = stats[5] if f0 is None else f0
+            frac = math.log(f0 / max(stats[5], tol)) / math.log(f0 / tol) if f0 > tol else 1.0
+            show(lo + (hi - lo) * min(max(frac, 0.0), 1.0), f"relaxation: max|f|={stats[5]:.1e} k Rm")
+            if reason == _CONVERGED:
+                return True
+            if reason == _REBUILD:
+                rebuild()
+        log.warning("packing relaxation stopped after %d steps with max residual force %.2e k Rm (tolerance %.1e)",
+                    MAX_RELAX_STEPS, stats[5], tol)
+        return False
+
+    rebuild()
+    # growth to the target compactness
+    while True:
+        reason = run(CHUNK, True)
+        show(800 * (state[0] ** 3 - s0**3) / phi_span, f"growth: phi={target * state[0]**3:.4f}")
+        if reason == _GROWN:
+            break
+        if reason == _REBUILD:
+            rebuild()
+    steps_grow = int(state[6])
+    rebuild()
+    # a coarse relaxation tells whether the target compactness is beyond jamming (mean overlap above the limit)
+    converged = relax(800, 850, FORCE_TOL_COARSE)
+    if overlap_limit is None or mean_overlap() <= overlap_limit:
+        converged = relax(850, 1000, FORCE_TOL)
+    steps_relax = int(state[6]) - steps_grow
+    # decompression: scale the radii down until the relaxed mean overlap is below the limit (jamming)
+    history = [(float(state[0]), mean_overlap())]
+    rounds = 0
+    while overlap_limit is not None and converged and history[-1][1] > overlap_limit and rounds < MAX_DECOMPRESS:
+        (s1, m1) = history[-1]
+        # a pair overlap drops by (R_i + R_j) ds ~ 2 ds at fixed centres; later rounds use the measured slope
+        slope = 2.0 if len(history) < 2 else max((history[-2][1] - m1) / (history[-2][0] - s1), 0.5)
+        state[0] = s1 - (m1 - 0.7 * overlap_limit) / slope
+        rounds += 1
+        converged = relax(850 + 30 * (rounds - 1), 850 + 30 * rounds, FORCE_TOL)
+        history.append((float(state[0]), mean_overlap()))
+    if overlap_limit is not None and history[-1][1] > overlap_limit:
+        log.warning("packing decompression left a mean overlap %.2e Rm above the limit %.1e after %d rounds",
+                    history[-1][1], overlap_limit, rounds)
+    show(1000, "done")
+    return {"steps_grow": steps_grow, "steps_relax": steps_relax,
+            "steps_decompress": int(state[6]) - steps_grow - steps_relax, "decompress_rounds": rounds,
+            "builds": lists.builds, "residual_force": float(stats[5]), "converged": converged,
+            "mean_overlap": history[-1][1], "s": float(state[0])}
+
+
+def _finish(domain: Solid, positions: np.ndarray, radii: np.ndarray, volume: float, bond_gap: float, seed: int,
+            info: dict) -> Packing:
+    rm = float(np.mean(radii))
+    pairs = find_bonds(positions, radii, bond_gap * rm)
+    fab = fabric_tensor(positions, pairs)
+    return Packing(positions=positions, radii=radii, domain_volume=volume,
+                   compactness=float(np.sum(4.0 / 3.0 * math.pi * radii**3) / volume),
+                   bond_pairs=pairs, bond_gap=float(bond_gap),
+                   mean_coordination=float(2.0 * len(pairs) / len(radii)), fabric=fab,
+                   fabric_error=float(np.max(np.abs(fab - np.eye(3) / 3.0))),
+                   depth=-domain.signed_distance(positions), max_overlap=max_overlap(positions, radii, domain) / rm,
+                   domain=domain.describe(), seed=int(seed), info=info)
+
+
+def _load(path: Path, key: dict) -> tuple[np.ndarray, np.ndarray, dict] | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if json.loads(str(z["key"])) != key:
+                log.warning("cache file %s holds another packing (hash collision?): recomputing", path)
+                return None
+            return z["positions"].copy(), z["radii"].copy(), json.loads(str(z["info"]))
+    except (OSError, KeyError, ValueError) as exc:
+        log.warning("cache file %s unreadable (%s): recomputing", path, exc)
+        return None
+
+
+def _save(path: Path, key: dict, positions: np.ndarray, radii: np.ndarray, info: dict) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp", dir=path.parent)
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, positions=positions, radii=radii, key=np.array(json.dumps(key, sort_keys=True)),
+                     info=np.array(json.dumps(info, sort_keys=True)))
+        os.replace(tmp, path)             # atomic: concurrent runs never see a partial file
+    except OSError as exc:
+        log.warning("could not write the packing cache %s: %s", path, exc)
+
+
+def pack(domain: Solid, *, n_particles: int | None = None, mean_radius: float | None = None,
+         dispersion: float = 0.25, seed: int = 0, target_compactness: float = 0.63, bond_gap: float = 1e-2,
+         overlap_limit: float | None = 2e-3, cache_dir: str | os.PathLike | None = None, cache: bool = True,
+         progress: bool = True) -> Packing:
+    """A dense random sphere packing of ``domain`` (SI units), from the cache when it was made before.
+
+    Parameters
+    ----------
+    domain : the solid to fill (:mod:`dem_solver.geometry`)
+    n_particles, mean_radius : exactly one: the number of spheres, or their
+        mean radius (m; then n = round(phi V / (4/3 pi Rm^3 (1 + d^2))))
+    dispersion : d, radii uniform in Rm (1 - d, 1 + d) before the common scaling
+    seed : seed of the one random stream (insertion and radii)
+    target_compactness : phi = sum 4/3 pi R^3 / V grown to; the result is
+        below it when the sample jams first (see ``overlap_limit``)
+    bond_gap : bond tolerance, fraction of the mean radius: pairs with gap
+        |x_j - x_i| - R_i - R_j < bond_gap Rm are bonded (not in the cache key)
+    overlap_limit : largest mean contact overlap left after relaxation,
+        fraction of the mean radius; above it the radii are scaled down
+        (decompression to the jamming point). None: keep the target exactly
+    cache_dir : cache folder (default :func:`default_cache_dir`); ``cache=False`` skips the cache
+    progress : a tqdm bar on stderr
+
+    Returns a :class:`Packing`. See the module docstring for the algorithm.
+    """
+    _check_inputs(domain, n_particles, mean_radius, dispersion, seed, target_compactness, bond_gap, overlap_limit)
+    volume = domain.volume
+    key, digest = cache_key(domain, None if n_particles is None else int(n_particles), mean_radius, dispersion,
+                            seed, target_compactness, overlap_limit)
+    path = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"packing-{digest}.npz"
+    t0 = time.perf_counter()
+    if cache and path.exists():
+        hit = _load(path, key)
+        if hit is not None:
+            positions, radii, info = hit
+            info = {**info, "from_cache": True, "cache_file": str(path)}
+            log.info("packing loaded from %s", path)
+            return _finish(domain, positions, radii, volume, bond_gap, seed, info)
+    rng = np.random.default_rng(seed)
+    radii = _draw_radii(rng, volume, None if n_particles is None else int(n_particles), mean_radius, dispersion,
+                        target_compactness)
+    scale = float(np.mean(radii))
+    rf = np.ascontiguousarray(radii / scale)
+    s0 = min((PHI_INSERT / target_compactness) ** (1.0 / 3.0), 1.0)
+    with tqdm(total=1000, desc=f"packing {len(rf)} spheres", file=sys.stderr, disable=not progress,
+              bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining} {postfix}") as bar:
+        x = _insert(rng, domain, rf, scale, s0)
+        # spatial order (cells of ~4 radii, x-major) for memory locality of the kernels
+        cell = np.floor((x - x.min(axis=0)) / 4.0).astype(np.int64)
+        order = np.lexsort((cell[:, 2], cell[:, 1], cell[:, 0]))
+        x = np.ascontiguousarray(x[order])
+        rf = np.ascontiguousarray(rf[order])
+        info = _compact(x, rf, _Lists(domain, scale, len(rf)), s0, target_compactness, overlap_limit, bar)
+    positions = x * scale
+    radii = rf * (info["s"] * scale)
+    inside = domain.contains(positions)
+    if not np.all(inside):
+        raise SolverError(f"{np.count_nonzero(~inside)} sphere centres left the domain during compaction")
+    info.update(n=len(radii), wall_time=time.perf_counter() - t0, from_cache=False)
+    log.info("packed %d spheres in %.1f s (growth %d, relaxation %d, decompression %d steps; %d list builds)",
+             len(radii), info["wall_time"], info["steps_grow"], info["steps_relax"], info["steps_decompress"],
+             info["builds"])
+    if cache:
+        _save(path, key, positions, radii, info)
+        info["cache_file"] = str(path)
+    return _finish(domain, positions, radii, volume, bond_gap, seed, info)
