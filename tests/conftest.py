@@ -11,3 +11,17 @@ def scene_factory():
     def make(name: str = "chain1d-reflection", **overrides):
         return load_scene(name, [f"{k.replace('__', '.')}={v}" for k, v in overrides.items()])
     return make
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_cache(tmp_path_factory):
+    """Packings and calibrations are cached on disk; tests use a fresh cache (as on a new machine)."""
+    import os
+
+    old = os.environ.get("BDCOUPLE_CACHE")
+    os.environ["BDCOUPLE_CACHE"] = str(tmp_path_factory.mktemp("bdcouple-cache"))
+    yield
+    if old is None:
+        os.environ.pop("BDCOUPLE_CACHE", None)
+    else:
+        os.environ["BDCOUPLE_CACHE"] = old
