@@ -10,7 +10,10 @@ def build_engine(scene):
     if scene.dim == 1:
         from cnem_solver.bar1d import build_bar
         return build_bar(scene)
-    raise SceneError("dim", scene.dim, "1 (the 3D CNEM is not built yet)")
+    if scene.dim == 3:
+        from cnem_solver.beam3d import build_beam
+        return build_beam(scene, stabilisation=scene.cnem.stabilisation, mass=scene.cnem.mass)
+    raise SceneError("dim", scene.dim, "1 or 3")
 
 
 def main(args: ParticipantArgs) -> None:

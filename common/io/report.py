@@ -821,8 +821,8 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
 
     The response is the free end's mean displacement along the load (x for
     ``step``, y for ``transverse``) or its mean rotation about x (``torque``);
-    u_mean is its time mean over the run, f0 its dominant frequency
-    (:func:`common.numerics.beam_theory.dominant_frequency`).
+    f0 is its dominant frequency (:func:`common.numerics.beam_theory.dominant_frequency`)
+    and u_mean its time mean over the whole periods of f0 that the run holds.
     """
     from common.io.scene import loads_scene
     from common.numerics.beam_theory import beam_theory, dominant_frequency
@@ -853,8 +853,16 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
         y = None if disp is None else disp[:, 1 if ld.kind == "transverse" else 0]
     if t is None or y is None:
         return out
-    out["u_mean"] = float(np.mean(y))
-    out["f0"] = dominant_frequency(t, y)
+    f0 = dominant_frequency(t, y)
+    out["f0"] = f0
+    # mean over whole periods of f0 (a partial period biases it by up to ~the amplitude / periods)
+    sel = np.ones(t.size, bool)
+    if f0 is not None and f0 > 0:
+        n_periods = int(np.floor((t[-1] - t[0]) * f0))
+        if n_periods >= 1:
+            sel = t <= t[0] + n_periods / f0
+            out["u_mean_periods"] = n_periods
+    out["u_mean"] = float(np.mean(y[sel]))
     return out
 
 

@@ -87,9 +87,16 @@ class DEM:
 
 @dataclass(frozen=True)
 class CNEM:
-    """Continuum model; ``h`` is the nodal spacing h_C."""
+    """Continuum model; ``h`` is the nodal spacing h_C.
+
+    3D: ``stabilisation`` a of the nodal integration, K = (1 - a) K_SCNI + a K_subcell
+    (0 = plain SCNI, which has spurious low-energy modes); ``mass`` ``inertia`` re-weights
+    the lumped masses across the section to the exact polar inertia, ``lumped`` is rho V_L.
+    """
 
     h: float = 4e-4  # m
+    stabilisation: float = 0.5
+    mass: str = "inertia"
 
 
 @dataclass(frozen=True)
@@ -254,7 +261,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "dem": {"mean_radius": ("length", ">0"), "dispersion": ("dimensionless", "[0,0.5)"), "seed": ("int", ">=0"),
             "bond_gap": ("dimensionless", "[0,0.5)"), "E_mu": ("pressure", ">0"), "nu_mu": ("dimensionless", "[0,0.5)"),
             "r_mu": ("dimensionless", "(0,2)")},
-    "cnem": {"h": ("length", ">0")},
+    "cnem": {"h": ("length", ">0"), "stabilisation": ("dimensionless", "[0,1]"),
+             "mass": ("choice:inertia,lumped", "")},
     "regions": {"dem_start": ("length", ">=0")},
     "coupling": {"weight": ("choice:" + ",".join(WEIGHTS), ""), "alpha": ("dimensionless", "(0,1)"),
                  "eps": ("dimensionless", "(0,0.5)"), "l": ("length|auto", ">=0"), "h_B": ("length", ">0"),

@@ -1,0 +1,392 @@
+"""The 3D CNEM beam as a participant engine: nodes, stabilised nodal integration, loads and probes.
+
+A cylinder along x in [0, L] (:func:`cnem_solver.nodes.cylinder_nodes`, spacing
+h_C = ``cnem.h``) is tetrahedralised (:class:`common.numerics.nn3d.Triangulation`)
+and integrated by SCNI with Laplace shape functions (:func:`common.numerics.scni.scni`):
+
+    K = (1 - a) K_nodal + a K_sub       (N/m, node-major dofs u[3 J + alpha]),
+    M = diagonal, rho V_L per dof (kg), by default re-weighted across the section to the
+        exact polar moment of inertia (:func:`inertia_matched_mass`),
+
+``a`` the sub-cell stabilisation (:data:`DEFAULT_STABILISATION`; PHYSICS.md section 2).
+The ``left`` clamp fixes every dof of the nodes within h/2 of x = 0 (the end-face
+layer: this also restrains the lateral contraction there), ``right`` those within h/2
+of x = L. The equations of motion M a = -K u + f_ext(t) are stepped by the same split
+velocity Verlet as the DEM (PHYSICS.md section 3)::
+
+    v_half = v_n + dt/2 (a_n + g_n);  u_{n+1} = u_n + dt v_half
+    a_{n+1} = M^-1 (-K u_{n+1} + f_ext(t_{n+1}))      (0 on clamped dofs)
+    v*      = v_half + dt/2 a_{n+1}                     -> predict()
+    v_{n+1} = v* + dt/2 g_{n+1}, g kept for the next step -> correct(g)
+
+Loads act on the free-end face x = L, ramped linearly over ``load.rise_time`` then held,
+with the DEM's conventions (dem_solver/beam3d.py) except that each face node takes the
+share of its tributary face area w_i (a third of each end-face hull triangle it
+belongs to, so that a uniform traction is represented exactly by the linear boundary
+interpolation), where the DEM gives equal shares to its (uniformly spread) particles:
+
+- ``step``: axial force F, f_i = F w_i / sum w;
+- ``transverse``: force F along y, the same shares;
+- ``torque``: torque T about x, f_i = T w_i (e_x x r_i) / sum w_i |r_i|^2 (r_i the offset
+  from the axis), so sum r_i x f_i = T e_x (a traction linear in r, as in Saint-Venant torsion);
+- ``velocity``: a uniform initial axial velocity, no load.
+
+External work by the trapezoid rule, sum 1/2 (f_n + f_{n+1}) . (u_{n+1} - u_n).
+Free-end response: the w-weighted mean displacement of the face nodes, and the
+w-weighted mean rotation about x, (r x u)_x / |r|^2 (the axis node excluded).
+Check points: the mass-weighted mean axial velocity/displacement of the nodes in a slab
+one layer spacing (~h) thick centred at x.
+
+Critical time step: dt_crit = 2 / omega_max, omega_max^2 the largest eigenvalue of
+M^-1 K on the free dofs (Lanczos on M^-1/2 K M^-1/2): the P-wave speed governs, not
+the bar speed.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from common.errors import SceneError, SolverError
+from common.io.scene import Scene
+from common.numerics.beam_theory import beam_theory
+from common.numerics.nn3d import Triangulation
+from common.numerics.scni import NodalIntegration, lumped_mass, scni, stiffness
+from cnem_solver.nodes import NodeSet, cylinder_nodes
+
+log = logging.getLogger(__name__)
+
+#: Sub-cell stabilisation a of K = (1 - a) K_nodal + a K_sub (PHYSICS.md section 2). Measured
+#: on the validation beam (L = 100 mm, D = 20 mm; see the module's tests and the report):
+#: a = 0 has spurious (checkerboard) modes from 15 kHz up, among the beam's first ten; from
+#: a = 0.3 up the spectrum below 50 kHz is free of them. a = 1 (sub-cell integration) locks
+#: in bending on coarse sections (static tip deflection 21 % / 8 % too small at h_C = 5 / 4 mm,
+#: two rings across the radius), a = 0.5 stays within 1.5 % there and within 2 % of the
+#: 3D (Timoshenko) answer at 3 mm, for a torsional stiffness 1-3 % softer than a = 1.
+DEFAULT_STABILISATION = 0.5
+
+#: Default lumping: ``"inertia"`` (:func:`inertia_matched_mass`); ``"lumped"`` is rho V_L.
+DEFAULT_MASS = "inertia"
+
+_EX = np.array([1.0, 0.0, 0.0])
+
+
+def theory(scene: Scene) -> dict:
+    """Static free-end response and first frequency of the scene's fixed-free beam (VALIDATION.md)."""
+    g, m, ld = scene.geometry, scene.material, scene.load
+    return beam_theory(ld.kind, ld.magnitude, g.length, g.diameter, m.E, m.nu, m.rho)
+
+
+def face_areas(tri: Triangulation, on_face: np.ndarray) -> np.ndarray:
+    """Tributary area (n,) m^2 of the nodes of a plane boundary face: a third of each hull
+    triangle whose three vertices are flagged ``on_face``; 0 elsewhere."""
+    f = tri.hull_faces
+    take = np.all(on_face[f], axis=1)
+    X = tri.x[f[take]]
+    area = 0.5 * np.linalg.norm(np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), axis=1)
+    return np.bincount(f[take].ravel(), weights=np.repeat(area / 3.0, 3), minlength=tri.n_nodes)
+
+
+def load_shares(kind: str, x_face: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Force per unit load magnitude (k, 3) on the face nodes at ``x_face`` (k, 3) m with tributary
+    areas ``w`` (k,) m^2: N/N for ``step`` (x) and ``transverse`` (y), N/(N m) for ``torque``
+    (f_i = w_i (e_x x r_i) / sum w_j |r_j|^2, so sum r_i x f_i = e_x); zeros otherwise."""
+    share = np.zeros((len(w), 3))
+    if kind == "step":
+        share[:, 0] = w / w.sum()
+    elif kind == "transverse":
+        share[:, 1] = w / w.sum()
+    elif kind == "torque":
+        r = np.array(x_face, dtype=float)
+        r[:, 0] = 0.0
+        share = w[:, None] * np.cross(_EX, r) / np.dot(w, np.sum(r * r, axis=1))
+    return share
+
+
+@dataclass
+class CnemBeam3D:
+    """A 3D CNEM beam participant (uncoupled for now: ``bridge_description`` refuses).
+
+    Operators (SI): ``K`` (3n, 3n) csr N/m and ``mass`` (3n,) kg, node-major dofs;
+    ``fixed`` (3n,) bool clamped dofs. State: ``u``, ``v``, ``acc`` (n, 3) in m, m/s,
+    m/s^2 (displacement from ``x0``, velocity, acceleration without coupling), ``g``
+    (n, 3) m/s^2 the coupling correction kept for the next half-kick.
+    """
+
+    role: str
+    scene: Scene
+    nodes: NodeSet
+    tri: Triangulation
+    ni: NodalIntegration
+    K: sp.csr_matrix
+    mass: np.ndarray
+    fixed: np.ndarray
+    loaded: np.ndarray          # int (k,) free-end face nodes
+    face_weight: np.ndarray     # (k,) tributary areas of the loaded nodes, m^2
+    load_dir: np.ndarray        # (k, 3) load per unit magnitude (N/N, or N/(N m) for torque)
+    checkpoints: list           # (name, slab mask (n,), x)
+    stabilisation: float
+    x0: np.ndarray              # (n, 3) reference positions, m
+    u: np.ndarray = field(default=None)
+    v: np.ndarray = field(default=None)
+    acc: np.ndarray = field(default=None)
+    g: np.ndarray = field(default=None)
+    dt: float = 0.0
+    t: float = 0.0
+    step: int = 0
+    external_work: float = 0.0
+
+    def __post_init__(self):
+        n = self.x0.shape[0]
+        self._free = np.flatnonzero(~self.fixed)
+        self.K_ff = self.K[self._free][:, self._free].tocsr()
+        self._fixed_nodes = self.fixed.reshape(n, 3)
+        self._inv_m = (1.0 / self.mass).reshape(n, 3)
+        for name in ("u", "v", "acc", "g"):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros((n, 3)))
+        self._f_old = np.zeros((n, 3))
+
+    # ------------------------------------------------------------------ engine protocol
+    @property
+    def n_dofs(self) -> int:
+        return self.x0.shape[0]
+
+    @property
+    def n_nodes(self) -> int:
+        return self.x0.shape[0]
+
+    def _load_factor(self, t: float) -> float:
+        ld = self.scene.load
+        if ld.kind not in ("step", "transverse", "torque"):
+            return 0.0
+        return ld.magnitude * (1.0 if ld.rise_time <= 0 else min(t / ld.rise_time, 1.0))
+
+    def _f_ext(self, t: float) -> np.ndarray:
+        f = np.zeros_like(self.x0)
+        f[self.loaded] = self._load_factor(t) * self.load_dir
+        f[self._fixed_nodes] = 0.0
+        return f
+
+    def internal_force(self, u: np.ndarray) -> np.ndarray:
+        """-K u (n, 3) N on the free dofs (0 on clamped dofs) for displacements u (n, 3) m."""
+        f = np.zeros(u.size)
+        f[self._free] = -(self.K_ff @ u.reshape(-1)[self._free])
+        return f.reshape(u.shape)
+
+    def _acceleration(self, f_ext: np.ndarray) -> np.ndarray:
+        a = (self.internal_force(self.u) + f_ext) * self._inv_m
+        a[self._fixed_nodes] = 0.0
+        return a
+
+    def omega_max(self, tol: float = 1e-8) -> float:
+        """Largest circular frequency (rad/s) of the clamped beam: sqrt of the top eigenvalue of M^-1 K."""
+        s = 1.0 / np.sqrt(self.mass[self._free])
+        A = (sp.diags(s) @ self.K_ff @ sp.diags(s)).tocsr()
+        v0 = np.random.default_rng(12345).standard_normal(A.shape[0])
+        lam = spla.eigsh(A, k=1, which="LA", tol=tol, v0=v0, return_eigenvectors=False)
+        return float(math.sqrt(max(float(lam[0]), 0.0)))
+
+    def critical_dt(self) -> float:
+        """2 / omega_max of the clamped beam, s."""
+        return 2.0 / self.omega_max()
+
+    def energy_scale(self) -> float:
+        th = theory(self.scene)
+        e0 = self.kinetic_energy()
+        if th["u_mean"] is not None:
+            e0 += abs(self.scene.load.magnitude * th["u_mean"]) * 2.0
+        return float(e0)
+
+    def bridge_description(self) -> dict:
+        raise SceneError("model", self.scene.model, "cnem: the 3D coupling is not built yet")
+
+    def start(self, dt: float) -> None:
+        if not dt > 0:
+            raise SolverError(f"the time step must be > 0, got {dt!r}")
+        self.dt = float(dt)
+        self.v[self._fixed_nodes] = 0.0
+        self._f_old = self._f_ext(self.t)
+        self.acc = self._acceleration(self._f_old)
+
+    def predict(self) -> np.ndarray:
+        h = 0.5 * self.dt
+        self.v += h * (self.acc + self.g)
+        du = self.dt * self.v
+        self.u += du
+        self.t += self.dt
+        self.step += 1
+        f_new = self._f_ext(self.t)
+        self.acc = self._acceleration(f_new)
+        self.external_work += float(0.5 * np.sum((self._f_old + f_new) * du))
+        self._f_old = f_new
+        self.v += h * self.acc
+        return self.v
+
+    def correct(self, g: np.ndarray | None) -> None:
+        if g is None:
+            self.g[:] = 0.0
+            return
+        self.g[:] = g
+        self.g[self._fixed_nodes] = 0.0
+        self.v += 0.5 * self.dt * self.g
+
+    # ------------------------------------------------------------------ diagnostics
+    def kinetic_energy(self) -> float:
+        """1/2 v . M v, J."""
+        return float(0.5 * np.dot(self.mass, (self.v * self.v).reshape(-1)))
+
+    def internal_energy(self) -> float:
+        """1/2 u . K u, J."""
+        uf = self.u.reshape(-1)[self._free]
+        return float(0.5 * uf @ (self.K_ff @ uf))
+
+    def free_end_response(self, u: np.ndarray | None = None) -> dict:
+        """Area-weighted mean displacement (3,) m and rotation about x (rad) of the free-end face."""
+        u = self.u if u is None else u
+        uf = u[self.loaded]
+        w = self.face_weight
+        r = self.x0[self.loaded].copy()
+        r[:, 0] = 0.0
+        r2 = np.sum(r * r, axis=1)
+        off = r2 > (1e-3 * self.nodes.h) ** 2           # the axis node (jittered by ~1e-6 h) has no rotation
+        rot = np.cross(r[off], uf[off])[:, 0] / r2[off]
+        return {"free_end/displacement": (w[:, None] * uf).sum(axis=0) / w.sum(),
+                "free_end/rotation": float(np.dot(w[off], rot) / w[off].sum())}
+
+    def response(self, u: np.ndarray | None = None) -> float:
+        """The scalar free-end response along the load (x, y or the rotation about x)."""
+        r = self.free_end_response(u)
+        kind = self.scene.load.kind
+        if kind == "torque":
+            return r["free_end/rotation"]
+        return float(r["free_end/displacement"][1 if kind == "transverse" else 0])
+
+    def sample(self) -> dict:
+        ke, ie = self.kinetic_energy(), self.internal_energy()
+        m = self.mass[0::3]
+        vel = np.array([np.dot(m[s], self.v[s, 0]) / m[s].sum() for _, s, _ in self.checkpoints])
+        disp = np.array([np.dot(m[s], self.u[s, 0]) / m[s].sum() for _, s, _ in self.checkpoints])
+        out = {"time": self.t, "step": self.step, "energy/kinetic": ke, "energy/internal": ie,
+               "energy/external_work": self.external_work, "energy/pure": ke + ie, "energy/overlap": 0.0,
+               "checkpoints/velocity": vel, "checkpoints/displacement": disp}
+        out.update(self.free_end_response())
+        return out
+
+    def field_positions(self) -> np.ndarray:
+        return self.x0
+
+    def fields(self) -> dict:
+        return {"fields/time": self.t, "fields/u": self.u.copy(), "fields/v": self.v.copy()}
+
+    # ------------------------------------------------------------------ verification helpers
+    def static_displacement(self, magnitude: float | None = None) -> np.ndarray:
+        """Displacements (n, 3) m solving K u = f_ext with the full (held) load, by sparse LU."""
+        mag = self.scene.load.magnitude if magnitude is None else magnitude
+        f = np.zeros_like(self.x0)
+        f[self.loaded] = mag * self.load_dir
+        u = np.zeros(self.x0.size)
+        u[self._free] = spla.splu(self.K_ff.tocsc()).solve(f.reshape(-1)[self._free])
+        return u.reshape(self.x0.shape)
+
+    def frequencies(self, k: int = 6) -> np.ndarray:
+        """The k lowest eigenfrequencies (Hz) of the clamped beam, K phi = omega^2 M phi (shift-invert)."""
+        Mf = sp.diags(self.mass[self._free]).tocsc()
+        lam = spla.eigsh(self.K_ff.tocsc(), k=k, M=Mf, sigma=0.0, which="LM", return_eigenvectors=False,
+                         v0=np.random.default_rng(7).standard_normal(self._free.size))
+        return np.sort(np.sqrt(np.maximum(lam, 0.0))) / (2.0 * math.pi)
+
+
+def inertia_matched_mass(m0: np.ndarray, x: np.ndarray, polar_moment: float) -> np.ndarray:
+    """Nodal masses m_i = m0_i (alpha + beta r_i^2) (n,) kg with the total mass of ``m0`` and the
+    polar moment of inertia sum m_i r_i^2 = ``polar_moment`` (kg m^2), r_i the distance of node i
+    from the x axis.
+
+    The nodal (lumped) quadrature of rho r^2 over a coarse cross-section puts the surface
+    nodes' whole cells at r = R: the lumped polar inertia of the validation beam is 13 %
+    (h_C = 5 mm), 11 % (4 mm) and 5 % (3 mm) too large, which lowers the torsional
+    frequency by 6 %, 5 % and 2.6 %. This moment-matched lumping removes that first-order
+    error and keeps the total mass (so every rigid translation; the layers being alike,
+    the mass per layer too, so axial and bending frequencies move by < 0.1 %); it
+    refuses a non-positive mass.
+    """
+    r2 = x[:, 1] ** 2 + x[:, 2] ** 2
+    A = np.array([[m0.sum(), m0 @ r2], [m0 @ r2, m0 @ (r2 * r2)]])
+    alpha, beta = np.linalg.solve(A, [m0.sum(), polar_moment])
+    m = m0 * (alpha + beta * r2)
+    if not np.all(m > 0):
+        raise SolverError("the inertia-matched lumped mass is not positive (node set too coarse)")
+    return m
+
+
+MASSES = ("lumped", "inertia")
+
+
+def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, mass: str = DEFAULT_MASS,
+               seed: int = 0, surface: str = "volume", merge_ratio: float = 0.1) -> CnemBeam3D:
+    """Nodes, SCNI operators, clamp, loads and probes of the scene's cylinder (module doc).
+
+    ``stabilisation`` is ``a`` of :func:`common.numerics.scni.stiffness`; ``mass``: ``"lumped"``
+    (rho V_L, :func:`~common.numerics.scni.lumped_mass`) or ``"inertia"``
+    (:func:`inertia_matched_mass` to the cylinder's rho pi R^4 L / 2); ``seed`` seeds the node
+    jitter; ``surface`` the radial scaling of the node set (:mod:`cnem_solver.nodes`);
+    ``merge_ratio`` is passed to :func:`~common.numerics.scni.scni`.
+    """
+    if scene.dim != 3 or scene.geometry.kind != "cylinder":
+        raise SceneError("geometry.kind", scene.geometry.kind, "cylinder (dim = 3) for the 3D CNEM beam")
+    if not stabilisation >= 0:
+        raise SolverError(f"the CNEM stabilisation a must be >= 0, got {stabilisation!r}")
+    if mass not in MASSES:
+        raise SolverError(f"mass must be one of {MASSES}, got {mass!r}")
+    t0 = _time.perf_counter()
+    g, mat, h = scene.geometry, scene.material, scene.cnem.h
+    x_lo, x_hi = scene.cnem_extent
+    L = x_hi - x_lo
+    nodes = cylinder_nodes(L, g.diameter, h, x0=x_lo, seed=seed, surface=surface)
+    tri = Triangulation(nodes.x)
+    ni = scni(tri, merge_ratio=merge_ratio)
+    K = stiffness(ni, mat.E, mat.nu, a=stabilisation)
+    m_dof = lumped_mass(ni, mat.rho)
+    x = nodes.x
+    if mass == "inertia":
+        polar = mat.rho * math.pi * g.diameter**4 / 32 * L
+        m_dof = np.repeat(inertia_matched_mass(m_dof[0::3], x, polar), 3)
+    n = nodes.n
+    h_layer = nodes.spacing_x
+    clamped = np.zeros(n, bool)
+    if "left" in scene.bc.clamped:
+        clamped |= x[:, 0] < x_lo + 0.5 * h_layer
+    if "right" in scene.bc.clamped:
+        clamped |= x[:, 0] > x_hi - 0.5 * h_layer
+    fixed = np.repeat(clamped, 3)
+    w_all = face_areas(tri, nodes.right)
+    loaded = np.flatnonzero(nodes.right)
+    w = w_all[loaded]
+    if not np.all(w > 0):
+        raise SolverError("a free-end face node has no tributary area (the end face is not one plane patch)")
+    ld = scene.load
+    share = load_shares(ld.kind, x[loaded], w)
+    cps = []
+    specified = [(c.name, c.model, c.x) for c in scene.outputs.checkpoints] or [
+        ("CnemCheckPoint", "cnem", 0.25 * g.length), ("OverlapCnemCheckPoint", "cnem", 0.5 * g.length),
+        ("OverlapDemCheckPoint", "dem", 0.5 * g.length), ("DemCheckPoint", "dem", 0.75 * g.length)]
+    for name, _model, xc in specified:
+        slab = np.abs(x[:, 0] - xc) <= 0.5 * h_layer * (1.0 + 1e-6)
+        if slab.any():
+            cps.append((name, slab, float(xc)))
+    beam = CnemBeam3D(role="cnem", scene=scene, nodes=nodes, tri=tri, ni=ni, K=K, mass=m_dof, fixed=fixed,
+                      loaded=loaded, face_weight=w, load_dir=share, checkpoints=cps,
+                      stabilisation=float(stabilisation), x0=x.copy())
+    if ld.kind == "velocity":
+        beam.v[~clamped, 0] = ld.magnitude
+    log.info("cnem beam: %d nodes, %d tetrahedra, %d integration points, a = %g, %s mass, %d clamped, "
+             "%d loaded, volume %.6g m^3 (cylinder %.6g), built in %.2f s", n, len(tri.tets), ni.n_points,
+             stabilisation, mass,
+             int(clamped.sum()), loaded.size, float(ni.volumes.sum()), math.pi * g.diameter**2 / 4 * L,
+             _time.perf_counter() - t0)
+    return beam
