@@ -187,8 +187,15 @@ def _cmd_report(a) -> int:
     if a.json:
         print(json.dumps(summarize(a.run), indent=2))
         return 0
+    from common.io.xdmf import write_xdmf
+
     for path in make_plots(a.run, a.out):
         print(path)
+    for role in ("dem", "cnem"):
+        if (a.run / f"{role}.h5").exists():
+            xdmf = write_xdmf(a.run / f"{role}.h5")
+            if xdmf is not None:
+                print(f"{xdmf}  (ParaView)")
     return 0
 
 
