@@ -6,6 +6,7 @@
     bdcouple report RUN [--json]
     bdcouple index RUN                                   run.h5 for processes started by hand
     bdcouple study weights
+    bdcouple calibrate --E 72.5GPa --nu 0.17              fit the DEM micro parameters
     bdcouple verify [dem|cnem]                           long verification runs (pytest -m slow)
     bdcouple bench transport
 
@@ -100,6 +101,15 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("what", choices=["weights", "packets"])
     st.add_argument("--out", type=Path, default=None, help="study folder (default: studies/<what>-<time>)")
     st.add_argument("--progress", action="store_true", help="show each run's progress bar")
+
+    cb = sub.add_parser("calibrate", help="fit the DEM beam-bond micro parameters (E_mu, r_mu) to a macroscopic E, nu")
+    cb.add_argument("--E", required=True, help="target Young's modulus, e.g. 72.5GPa")
+    cb.add_argument("--nu", required=True, type=float, help="target Poisson ratio")
+    cb.add_argument("--particles", type=int, default=10000, help="particles per tension sample (>= 10^4 for the issue's bound)")
+    cb.add_argument("--samples", type=int, default=3, help="packings whose mean response is fitted")
+    cb.add_argument("--nu-mu", type=float, default=0.3, help="beam-bond Poisson ratio")
+    cb.add_argument("--seed", type=int, default=0)
+    cb.add_argument("--no-check", action="store_true", help="skip the check on a fresh packing")
 
     vf = sub.add_parser("verify", help="the long verification runs (pytest -m slow), kept out of the default tests")
     vf.add_argument("what", nargs="?", default="all", help="all, or a keyword selecting tests (e.g. dem, cnem)")
@@ -209,6 +219,19 @@ def _cmd_study(a) -> int:
     return 0
 
 
+def _cmd_calibrate(a) -> int:
+    from common.io.units import parse_quantity
+    from dem_solver.calibration import calibrate, format_calibration, verify_calibration
+
+    E = parse_quantity(a.E, "pressure", field="--E")
+    cal = calibrate(E, a.nu, n_particles=a.particles, seed=a.seed, nu_mu=a.nu_mu, n_samples=a.samples,
+                    progress=sys.stderr.isatty())
+    check = None if a.no_check else verify_calibration(cal)
+    print(format_calibration(cal, check))
+    print(f"scene lines: [dem] E_mu = \"{cal.E_mu / 1e9:.4g} GPa\", r_mu = {cal.r_mu:.4f}, nu_mu = {cal.nu_mu}")
+    return 0
+
+
 def _cmd_verify(a) -> int:
     import subprocess
 
@@ -234,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     role = a.command if a.command in ("dem", "cnem", "interface") else None
     _setup_logging(a.log_level, role)
     handlers = {"run": _cmd_run, "scenes": _cmd_scenes, "check": _cmd_check, "report": _cmd_report,
-                "bench": _cmd_bench, "study": _cmd_study, "index": _cmd_index, "verify": _cmd_verify, "dem": _cmd_participant, "cnem": _cmd_participant,
+                "bench": _cmd_bench, "study": _cmd_study, "index": _cmd_index, "verify": _cmd_verify, "calibrate": _cmd_calibrate, "dem": _cmd_participant, "cnem": _cmd_participant,
                 "interface": _cmd_participant}
     try:
         return handlers[a.command](a)
