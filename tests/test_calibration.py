@@ -52,7 +52,7 @@ def paper_point(specimen):
 @pytest.fixture(scope="module")
 def calibration(cache_dir, specimen):
     # same packing as ``specimen`` (same cache folder and inputs): a cache hit
-    return calibrate(E_SILICA, NU_SILICA, n_particles=N, seed=0, cache_dir=cache_dir, progress=False)
+    return calibrate(E_SILICA, NU_SILICA, n_particles=N, seed=0, cache_dir=cache_dir, progress=False, n_samples=1)
 
 
 # ---------------------------------------------------------------------- unit
@@ -237,7 +237,7 @@ def test_calibration_reproduces_the_targets_on_the_fitting_sample(calibration):
 
 def test_calibration_cache(calibration, cache_dir):
     """The second call reads the JSON cache: same numbers, no solve."""
-    again = calibrate(E_SILICA, NU_SILICA, n_particles=N, seed=0, cache_dir=cache_dir, progress=False)
+    again = calibrate(E_SILICA, NU_SILICA, n_particles=N, seed=0, cache_dir=cache_dir, progress=False, n_samples=1)
     assert again.from_cache and not calibration.from_cache
     assert (again.E_mu, again.r_mu, again.E, again.nu) == (calibration.E_mu, calibration.r_mu, calibration.E,
                                                            calibration.nu)
@@ -268,7 +268,7 @@ def test_calibration_on_a_fresh_sample(calibration, cache_dir):
 def test_unreachable_nu_is_a_clear_error(cache_dir, specimen):
     """nu = 0.45 is beyond nu(r_mu = 0.2) ~ 0.37 on this packing: the error names the reachable range."""
     with pytest.raises(UnreachableTarget) as info:
-        calibrate(E_SILICA, 0.45, n_particles=N, seed=0, cache_dir=cache_dir, progress=False, cache=False)
+        calibrate(E_SILICA, 0.45, n_particles=N, seed=0, cache_dir=cache_dir, progress=False, cache=False, n_samples=1)
     err = info.value
     assert isinstance(err, CalibrationError) and isinstance(err, BdcoupleError)
     lo, hi = err.nu_range
@@ -284,4 +284,4 @@ def test_unreachable_nu_is_a_clear_error(cache_dir, specimen):
 ])
 def test_invalid_inputs(kwargs, match, cache_dir):
     with pytest.raises(ValueError, match=match):
-        calibrate(**kwargs, n_particles=N, cache_dir=cache_dir, progress=False)
+        calibrate(**{"n_samples": 1, **kwargs}, n_particles=N, cache_dir=cache_dir, progress=False)
