@@ -116,8 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     vf.add_argument("--tests", type=Path, default=None, help="the tests folder (default: ./tests)")
 
     b = sub.add_parser("bench", help="benchmarks (ratios measured in one run)")
-    b.add_argument("what", choices=["transport"])
-    b.add_argument("--steps", type=int, default=2000)
+    b.add_argument("what", help="transport, or a solver benchmark registered under bdcouple.benchmarks (dem)")
+    b.add_argument("--steps", type=int, default=None)
+    b.add_argument("--sizes", default=None, help="comma-separated problem sizes (solver benchmarks)")
     b.add_argument("--json", action="store_true")
     return p
 
@@ -245,11 +246,19 @@ def _cmd_verify(a) -> int:
 
 
 def _cmd_bench(a) -> int:
-    from common.transport.bench import bench_transport, format_table
+    if a.what == "transport":
+        from common.transport.bench import bench_transport, format_table
 
-    rows = bench_transport(steps=a.steps)
-    print(json.dumps(rows, indent=2) if a.json else format_table(rows))
-    return 0
+        rows = bench_transport(steps=a.steps or 2000)
+        print(json.dumps(rows, indent=2) if a.json else format_table(rows))
+        return 0
+    from importlib.metadata import entry_points
+
+    found = {ep.name: ep for ep in entry_points(group="bdcouple.benchmarks")}
+    if a.what not in found:
+        raise BdcoupleError(f"unknown benchmark '{a.what}': transport, " + ", ".join(sorted(found)))
+    argv = (["--steps", str(a.steps)] if a.steps else []) + (["--sizes", a.sizes] if a.sizes else [])
+    return found[a.what].load()(argv + (["--json"] if a.json else []))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,115 @@
+"""``bdcouple bench dem``: bond throughput, step time against N, memory per particle, parallel speed-up.
+
+Each size runs in a fresh subprocess (so its peak resident memory is its
+own): pack a cylinder of N particles (cached), build the bonds and the
+velocity-Verlet dynamics, time ``steps`` full steps (bond kernel + update)
+with the serial kernel and with the parallel per-bond kernel + gather.
+Ratios are measured in one run on one machine; nothing here is asserted.
+"""
+from __future__ import annotations
+
+import json
+import math
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+SIZES = (5000, 20000, 80000)
+
+
+def _measure_one(n: int, steps: int) -> dict:
+    from dem_solver import integrator as vv
+    from dem_solver.geometry import Cylinder
+    from dem_solver.packing import pack
+    from dem_solver.state import BondSet, ParticleState
+
+    # a slender cylinder (L = 5 D) holding about n particles of radius 1 mm
+    r = 1e-3
+    vol = n * 4 / 3 * math.pi * r**3 * 1.0625 / 0.63
+    D = (4 * vol / (5 * math.pi)) ** (1 / 3)
+    pk = pack(Cylinder(length=5 * D, diameter=D), n_particles=n, seed=0, bond_gap=0.01, progress=False)
+    x, rad = pk.positions, pk.radii
+    state = ParticleState.from_spheres(x, rad, 2200.0 / 0.63)
+    bonds = BondSet.from_positions(x, rad, pk.bond_pairs, 247.2e9, 0.6987, 0.3)
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    out = {"particles": state.n, "bonds": bonds.m}
+    for label, parallel in (("serial", False), ("parallel", True)):
+        s = state.copy()
+        rng = np.random.default_rng(0)
+        s.v[:] = 1e-3 * rng.normal(size=s.v.shape)
+        dyn = vv.init(s, bonds, parallel=parallel)
+        dt = 1e-9
+        for _ in range(5):  # compile and warm up
+            vv.step(s, dyn, dt)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            vv.step(s, dyn, dt)
+        step_s = (time.perf_counter() - t0) / steps
+        f, tq = np.zeros((s.n, 3)), np.zeros((s.n, 3))
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            dyn.field.forces(s.x, s.q, f, tq)
+        kern_s = (time.perf_counter() - t0) / steps
+        out[f"{label}_step_ms"] = 1e3 * step_s
+        out[f"{label}_kernel_ms"] = 1e3 * kern_s
+        out[f"{label}_bond_updates_per_s"] = bonds.m / kern_s
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    out["peak_rss_MiB"] = rss / 1024
+    out["rss_per_particle_KiB"] = (rss - min(rss_before, rss)) / state.n + 0.0
+    out["peak_rss_per_particle_KiB"] = rss / state.n
+    out["parallel_speedup"] = out["serial_step_ms"] / out["parallel_step_ms"]
+    return out
+
+
+def bench_dem(sizes=SIZES, steps: int = 50) -> list[dict]:
+    """One subprocess per size; returns the rows (see the module docstring)."""
+    rows = []
+    for n in sizes:
+        res = subprocess.run([sys.executable, "-m", "dem_solver.bench", "--one", str(n), "--steps", str(steps)],
+                             capture_output=True, text=True, check=True)
+        rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    return rows
+
+
+def growth_exponent(rows: list[dict], key: str = "serial_step_ms") -> float:
+    """Fitted p in cost ~ N^p over the sizes measured."""
+    n = np.array([r["particles"] for r in rows], float)
+    c = np.array([r[key] for r in rows], float)
+    return float(np.polyfit(np.log(n), np.log(c), 1)[0])
+
+
+def format_table(rows: list[dict]) -> str:
+    head = ("particles  bonds    step ms (serial)  step ms (parallel)  speed-up  M bond updates/s/core (serial)  "
+            "peak RSS MiB  KiB/particle")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['particles']:9d}  {r['bonds']:7d}  {r['serial_step_ms']:16.2f}  {r['parallel_step_ms']:18.2f}"
+                     f"  {r['parallel_speedup']:8.2f}  {r['serial_bond_updates_per_s'] / 1e6:30.2f}  "
+                     f"{r['peak_rss_MiB']:12.0f}  {r['peak_rss_per_particle_KiB']:12.2f}")
+    if len(rows) >= 2:
+        lines.append(f"fitted growth exponent of the serial step time: {growth_exponent(rows):.2f} (linear = 1)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="bdcouple bench dem")
+    p.add_argument("--one", type=int)
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--sizes", type=str, default=",".join(map(str, SIZES)))
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    if a.one:
+        print(json.dumps(_measure_one(a.one, a.steps)))
+        return 0
+    rows = bench_dem(tuple(int(s) for s in a.sizes.split(",")), a.steps)
+    print(json.dumps(rows, indent=2) if a.json else format_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
