@@ -14,10 +14,15 @@ def scene_factory():
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _private_cache(tmp_path_factory):
-    """Packings and calibrations are cached on disk; tests use a fresh cache (as on a new machine)."""
+def _private_cache(tmp_path_factory, request):
+    """Packings and calibrations are cached on disk; the default tests use a fresh cache (as on a
+    new machine). The verification runs (-m slow) keep the user's cache: their packings take minutes."""
     import os
 
+    markexpr = request.config.getoption("-m") or ""
+    if "slow" in markexpr and "not slow" not in markexpr:
+        yield
+        return
     old = os.environ.get("BDCOUPLE_CACHE")
     os.environ["BDCOUPLE_CACHE"] = str(tmp_path_factory.mktemp("bdcouple-cache"))
     yield
