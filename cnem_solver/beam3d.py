@@ -56,7 +56,9 @@ from common.errors import SceneError, SolverError
 from common.io.scene import Scene
 from common.numerics.beam_theory import beam_theory
 from common.numerics.nn3d import Triangulation
-from common.numerics.scni import NodalIntegration, lumped_mass, scni, stiffness
+from common.numerics.model1d import default_checkpoints
+from common.numerics.scni import NodalIntegration, _elastic, lame, lumped_mass, scni, stiffness
+from common.numerics.weights import continuum_weight
 from cnem_solver.nodes import NodeSet, cylinder_nodes
 
 log = logging.getLogger(__name__)
@@ -110,7 +112,7 @@ def load_shares(kind: str, x_face: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 @dataclass
 class CnemBeam3D:
-    """A 3D CNEM beam participant (uncoupled for now: ``bridge_description`` refuses).
+    """A 3D CNEM beam participant; in a coupled scene the CNEM subdomain [0, b1], weighted.
 
     Operators (SI): ``K`` (3n, 3n) csr N/m and ``mass`` (3n,) kg, node-major dofs;
     ``fixed`` (3n,) bool clamped dofs. State: ``u``, ``v``, ``acc`` (n, 3) in m, m/s,
@@ -132,6 +134,10 @@ class CnemBeam3D:
     checkpoints: list           # (name, slab mask (n,), x)
     stabilisation: float
     x0: np.ndarray              # (n, 3) reference positions, m
+    alpha: np.ndarray = field(default=None)     # (n,) continuum weight at the nodes (1 uncoupled)
+    bridge: np.ndarray = field(default=None)    # int, bridge nodes (coupled), else empty
+    in_zone: np.ndarray = field(default=None)   # bool (n,), node in the bridging zone
+    free_end: bool = True                       # the free-end face x = L belongs to this model
     u: np.ndarray = field(default=None)
     v: np.ndarray = field(default=None)
     acc: np.ndarray = field(default=None)
@@ -151,6 +157,16 @@ class CnemBeam3D:
             if getattr(self, name) is None:
                 setattr(self, name, np.zeros((n, 3)))
         self._f_old = np.zeros((n, 3))
+        if self.alpha is None:
+            self.alpha = np.ones(n)
+        if self.bridge is None:
+            self.bridge = np.zeros(0, dtype=np.int64)
+        if self.in_zone is None:
+            self.in_zone = np.zeros(n, bool)
+
+    @property
+    def coupled(self) -> bool:
+        return self.scene.model == "coupled"
 
     # ------------------------------------------------------------------ engine protocol
     @property
@@ -204,7 +220,12 @@ class CnemBeam3D:
         return float(e0)
 
     def bridge_description(self) -> dict:
-        raise SceneError("model", self.scene.model, "cnem: the 3D coupling is not built yet")
+        """ids, positions (nb, 3) m, weighted nodal masses (nb,) kg, dt_crit s (weighted system), spacing m."""
+        if not self.coupled:
+            raise SceneError("model", self.scene.model, "coupled for a bridge description")
+        d = self.bridge
+        return {"ids": d.astype(np.int64), "positions": self.x0[d].copy(), "masses": self.mass[0::3][d].copy(),
+                "dt_crit": self.critical_dt(), "spacing": float(self.nodes.h)}
 
     def start(self, dt: float) -> None:
         if not dt > 0:
@@ -226,13 +247,20 @@ class CnemBeam3D:
         self.external_work += float(0.5 * np.sum((self._f_old + f_new) * du))
         self._f_old = f_new
         self.v += h * self.acc
+        if self.coupled:
+            return self.v[self.bridge].copy()
         return self.v
 
     def correct(self, g: np.ndarray | None) -> None:
+        """Coupled: g (nb, 3) m/s^2 on the bridge nodes (zero elsewhere); uncoupled: (n, 3) or None."""
         if g is None:
             self.g[:] = 0.0
             return
-        self.g[:] = g
+        if self.coupled:
+            self.g[:] = 0.0
+            self.g[self.bridge] = np.asarray(g, dtype=float).reshape(-1, 3)
+        else:
+            self.g[:] = g
         self.g[self._fixed_nodes] = 0.0
         self.v += 0.5 * self.dt * self.g
 
@@ -245,6 +273,25 @@ class CnemBeam3D:
         """1/2 u . K u, J."""
         uf = self.u.reshape(-1)[self._free]
         return float(0.5 * uf @ (self.K_ff @ uf))
+
+    def cell_energies(self, u: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Weighted elastic energy per nodal cell (n,) and per stabilisation sub-cell (ns,), J:
+        (1 - a) alpha_L V_L w(B_L u) and a alpha_L(s) V_s w(B_s u), w the strain energy density;
+        their sum is 1/2 u . K u (the weighted K of :func:`weighted_stiffness`)."""
+        u = self.u if u is None else u
+        lam, mu = lame(self.scene.material.E, self.scene.material.nu)
+        a = self.stabilisation
+
+        def density(G):
+            F = np.stack([g @ u for g in G], axis=2)          # [c, alpha, i] = du_alpha/dx_i
+            eps = 0.5 * (F + np.transpose(F, (0, 2, 1)))
+            tr = np.trace(eps, axis1=1, axis2=2)
+            return 0.5 * lam * tr**2 + mu * np.sum(eps * eps, axis=(1, 2))
+
+        ni = self.ni
+        e_nodal = (1.0 - a) * self.alpha * ni.volumes * density(ni.G)
+        e_sub = a * self.alpha[ni.sub_node] * ni.sub_volumes * density(ni.Gs) if a else np.zeros(ni.sub_volumes.size)
+        return e_nodal, e_sub
 
     def free_end_response(self, u: np.ndarray | None = None) -> dict:
         """Area-weighted mean displacement (3,) m and rotation about x (rad) of the free-end face."""
@@ -272,10 +319,17 @@ class CnemBeam3D:
         m = self.mass[0::3]
         vel = np.array([np.dot(m[s], self.v[s, 0]) / m[s].sum() for _, s, _ in self.checkpoints])
         disp = np.array([np.dot(m[s], self.u[s, 0]) / m[s].sum() for _, s, _ in self.checkpoints])
+        overlap = 0.0
+        if self.coupled:
+            e_nodal, e_sub = self.cell_energies()
+            ke_n = 0.5 * np.sum(self.mass.reshape(-1, 3) * self.v * self.v, axis=1)
+            z = self.in_zone
+            overlap = float(ke_n[z].sum() + e_nodal[z].sum() + e_sub[z[self.ni.sub_node]].sum())
         out = {"time": self.t, "step": self.step, "energy/kinetic": ke, "energy/internal": ie,
-               "energy/external_work": self.external_work, "energy/pure": ke + ie, "energy/overlap": 0.0,
-               "checkpoints/velocity": vel, "checkpoints/displacement": disp}
-        out.update(self.free_end_response())
+               "energy/external_work": self.external_work, "energy/pure": ke + ie - overlap,
+               "energy/overlap": overlap, "checkpoints/velocity": vel, "checkpoints/displacement": disp}
+        if self.free_end:
+            out.update(self.free_end_response())
         return out
 
     def field_positions(self) -> np.ndarray:
@@ -350,13 +404,20 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
     nodes = cylinder_nodes(L, g.diameter, h, x0=x_lo, seed=seed, surface=surface)
     tri = Triangulation(nodes.x)
     ni = scni(tri, merge_ratio=merge_ratio)
-    K = stiffness(ni, mat.E, mat.nu, a=stabilisation)
     m_dof = lumped_mass(ni, mat.rho)
     x = nodes.x
     if mass == "inertia":
         polar = mat.rho * math.pi * g.diameter**4 / 32 * L
         m_dof = np.repeat(inertia_matched_mass(m_dof[0::3], x, polar), 3)
     n = nodes.n
+    coupled = scene.model == "coupled"
+    if coupled:
+        alpha, bridge, in_zone = _bridge_weights(scene, x, h)
+        K = weighted_stiffness(ni, mat.E, mat.nu, alpha, a=stabilisation)
+        m_dof = m_dof * np.repeat(alpha, 3)
+    else:
+        alpha, bridge, in_zone = np.ones(n), np.zeros(0, dtype=np.int64), np.zeros(n, bool)
+        K = stiffness(ni, mat.E, mat.nu, a=stabilisation)
     h_layer = nodes.spacing_x
     clamped = np.zeros(n, bool)
     if "left" in scene.bc.clamped:
@@ -364,24 +425,34 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
     if "right" in scene.bc.clamped:
         clamped |= x[:, 0] > x_hi - 0.5 * h_layer
     fixed = np.repeat(clamped, 3)
+    if np.any(clamped[bridge]):
+        raise SceneError("bc.clamped", list(scene.bc.clamped), "a clamped end cannot lie in the bridging zone")
+    free_end = abs(x_hi - g.length) < 1e-9 * g.length
     w_all = face_areas(tri, nodes.right)
-    loaded = np.flatnonzero(nodes.right)
+    loaded = np.flatnonzero(nodes.right) if free_end else np.zeros(0, dtype=np.int64)
     w = w_all[loaded]
     if not np.all(w > 0):
         raise SolverError("a free-end face node has no tributary area (the end face is not one plane patch)")
     ld = scene.load
-    share = load_shares(ld.kind, x[loaded], w)
+    share = load_shares(ld.kind, x[loaded], w) if free_end else np.zeros((0, 3))
     cps = []
-    specified = [(c.name, c.model, c.x) for c in scene.outputs.checkpoints] or [
+    specified = [(c.name, c.model, c.x) for c in scene.outputs.checkpoints] or (
+        default_checkpoints(scene) if coupled else None) or [
         ("CnemCheckPoint", "cnem", 0.25 * g.length), ("OverlapCnemCheckPoint", "cnem", 0.5 * g.length),
         ("OverlapDemCheckPoint", "dem", 0.5 * g.length), ("DemCheckPoint", "dem", 0.75 * g.length)]
-    for name, _model, xc in specified:
+    for name, model, xc in specified:
+        if coupled and model != "cnem":
+            continue
         slab = np.abs(x[:, 0] - xc) <= 0.5 * h_layer * (1.0 + 1e-6)
         if slab.any():
             cps.append((name, slab, float(xc)))
     beam = CnemBeam3D(role="cnem", scene=scene, nodes=nodes, tri=tri, ni=ni, K=K, mass=m_dof, fixed=fixed,
                       loaded=loaded, face_weight=w, load_dir=share, checkpoints=cps,
-                      stabilisation=float(stabilisation), x0=x.copy())
+                      stabilisation=float(stabilisation), x0=x.copy(), alpha=alpha, bridge=bridge,
+                      in_zone=in_zone, free_end=free_end)
+    if coupled:
+        log.info("cnem bridging: %d bridge nodes, %d in the zone, alpha in [%.3g, %.3g]", bridge.size,
+                 int(in_zone.sum()), float(alpha.min()), float(alpha.max()))
     if ld.kind == "velocity":
         beam.v[~clamped, 0] = ld.magnitude
     log.info("cnem beam: %d nodes, %d tetrahedra, %d integration points, a = %g, %s mass, %d clamped, "
@@ -390,3 +461,34 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
              int(clamped.sum()), loaded.size, float(ni.volumes.sum()), math.pi * g.diameter**2 / 4 * L,
              _time.perf_counter() - t0)
     return beam
+
+
+def _bridge_weights(scene: Scene, x: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuum weight alpha(s) at the nodes (n,), s = (x - b0) / L_B clipped above at 1 (the CNEM
+    ends at b1), the bridge nodes (x >= b0 - 1.5 h: the natural neighbours of the zone, whose
+    support meets it) and the in-zone flags."""
+    b0, b1 = scene.bridge
+    cp = scene.coupling
+    s = np.minimum((x[:, 0] - b0) / (b1 - b0), 1.0)
+    alpha = continuum_weight(s, cp.weight, cp.eps, cp.alpha)
+    bridge = np.flatnonzero(x[:, 0] >= b0 - 1.5 * h).astype(np.int64)
+    in_zone = (x[:, 0] >= b0) & (x[:, 0] <= b1 + 1e-9 * scene.geometry.length)
+    return alpha, bridge, in_zone
+
+
+def weighted_stiffness(ni: NodalIntegration, E: float, nu: float, alpha: np.ndarray, *,
+                       a: float = DEFAULT_STABILISATION) -> sp.csr_matrix:
+    """The bridging-domain stiffness (3n, 3n), N/m: every nodal cell's stress contribution weighted
+    by its node's alpha (PHYSICS.md section 3), the stabilisation sub-cells by their node's alpha:
+
+        K_alpha = (1 - a) sum_L alpha_L V_L B_L^T D B_L + a sum_s alpha_L(s) V_s B_s^T D B_s.
+
+    Exact per cell (the energy is sum_L alpha_L times cell L's energy: energy consistent), equal to
+    :func:`~common.numerics.scni.stiffness` for alpha = 1 and symmetric positive semi-definite
+    with the same rigid modes (each cell's term annihilates them)."""
+    lam, mu = lame(E, nu)
+    K = _elastic(ni.G, ni.volumes * alpha, lam, mu)
+    if a:
+        K = (1.0 - a) * K + a * _elastic(ni.Gs, ni.sub_volumes * alpha[ni.sub_node], lam, mu)
+    K = 0.5 * (K + K.T)
+    return K.tocsr()

@@ -27,6 +27,7 @@ import numpy as np
 from common.errors import SceneError
 from common.io.scene import Scene
 from common.numerics.beam_theory import beam_theory
+from common.numerics.model1d import default_checkpoints
 from dem_solver import integrator as vv
 from dem_solver.state import BondSet, ParticleState
 
@@ -41,7 +42,7 @@ def theory(scene: Scene) -> dict:
 
 @dataclass
 class Beam3D:
-    """A 3D DEM beam participant (uncoupled for now: ``bridge_description`` refuses)."""
+    """A 3D DEM beam participant; in a coupled scene the DEM subdomain [dem_start, L], weighted."""
 
     role: str
     scene: Scene
@@ -52,6 +53,13 @@ class Beam3D:
     load_dir: np.ndarray  # (k, 3) unit load share per loaded particle (force per unit magnitude)
     checkpoints: list  # (name, slab mask, x)
     x0: np.ndarray  # reference positions (n, 3)
+    # bridging domain (coupled scenes): weights alpha_D = 1 - alpha at the centres / bond midpoints
+    w_particle: np.ndarray | None = None  # (n,), 1 when uncoupled
+    w_bond: np.ndarray | None = None  # (m,)
+    bridge: np.ndarray | None = None  # int, bridge particles (coupled) or empty
+    in_zone: np.ndarray | None = None  # bool (n,), centre in the bridging zone
+    bond_in_zone: np.ndarray | None = None  # bool (m,), bond midpoint in the zone
+    free_end: bool = True
     dyn: vv.Dynamics | None = None
     dt: float = 0.0
     t: float = 0.0
@@ -69,14 +77,49 @@ class Beam3D:
             return 0.0
         return ld.magnitude * (1.0 if ld.rise_time <= 0 else min(t / ld.rise_time, 1.0))
 
+    def __post_init__(self):
+        n, m = self.state.n, self.bonds.m
+        if self.w_particle is None:
+            self.w_particle = np.ones(n)
+        if self.w_bond is None:
+            self.w_bond = np.ones(m)
+        if self.bridge is None:
+            self.bridge = np.zeros(0, dtype=np.int64)
+        if self.in_zone is None:
+            self.in_zone = np.zeros(n, bool)
+        if self.bond_in_zone is None:
+            self.bond_in_zone = np.zeros(m, bool)
+        self._dt_crit = None
+
+    @property
+    def coupled(self) -> bool:
+        return self.scene.model == "coupled"
+
+    @property
+    def wmass(self) -> np.ndarray:
+        """Weighted masses alpha_D m (n,), kg."""
+        return self.state.mass * self.w_particle
+
+    @property
+    def winertia(self) -> np.ndarray:
+        """Weighted moments of inertia alpha_D I (n,), kg m^2."""
+        return self.state.inertia * self.w_particle
+
     def _f_ext(self, t: float) -> np.ndarray:
         f = np.zeros((self.state.n, 3))
-        f[self.loaded] = self._load_factor(t) * self.load_dir
+        f[self.loaded] = self._load_factor(t) * self.load_dir * self.w_particle[self.loaded, None]
         return f
 
     def critical_dt(self) -> float:
-        """2 / omega_max with rotations, of the unclamped beam (clamping only raises it), s."""
-        return float(vv.critical_time_step(self.state, self.bonds, method="lanczos"))
+        """2 / omega_max with rotations, of the unclamped (weighted) beam (clamping only raises it), s."""
+        if self._dt_crit is None:
+            if self.coupled:
+                self._dt_crit = float(vv.critical_time_step(self.state, self.bonds, method="lanczos",
+                                                            bond_weight=self.w_bond, mass=self.wmass,
+                                                            inertia=self.winertia))
+            else:
+                self._dt_crit = float(vv.critical_time_step(self.state, self.bonds, method="lanczos"))
+        return self._dt_crit
 
     def energy_scale(self) -> float:
         th = theory(self.scene)
@@ -86,13 +129,22 @@ class Beam3D:
         return float(e0)
 
     def bridge_description(self) -> dict:
-        raise SceneError("model", self.scene.model, "dem: the 3D coupling is not built yet")
+        """ids, positions (nb, 3) m, weighted masses (nb,) kg, dt_crit s (weighted system), spacing m."""
+        if not self.coupled:
+            raise SceneError("model", self.scene.model, "coupled for a bridge description")
+        d = self.bridge
+        return {"ids": d.astype(np.int64), "positions": self.state.x[d].copy(), "masses": self.wmass[d].copy(),
+                "dt_crit": self.critical_dt(), "spacing": 2.0 * self.scene.dem.mean_radius}
 
     def start(self, dt: float) -> None:
         self.dt = float(dt)
         self.state.v[self.clamped] = 0.0
         self.state.w[self.clamped] = 0.0
-        self.dyn = vv.init(self.state, self.bonds, f_ext=self._f_ext(0.0), fixed=self.clamped)
+        if self.coupled:
+            self.dyn = vv.init(self.state, self.bonds, bond_weight=self.w_bond, mass=self.wmass,
+                               inertia=self.winertia, f_ext=self._f_ext(0.0), fixed=self.clamped)
+        else:
+            self.dyn = vv.init(self.state, self.bonds, f_ext=self._f_ext(0.0), fixed=self.clamped)
 
     def predict(self) -> np.ndarray:
         x_old = self.state.x.copy()
@@ -103,10 +155,18 @@ class Beam3D:
         v = vv.predict(self.state, self.dyn, self.dt)
         du = self.state.x - x_old
         self.external_work += float(0.5 * np.sum((f_old + self.dyn.f_ext) * du))
+        if self.coupled:
+            return v[self.bridge].copy()
         return v
 
     def correct(self, g: np.ndarray | None) -> None:
-        vv.correct(self.state, self.dyn, self.dt, None if g is None else g)
+        """Coupled: g (nb, 3) m/s^2 on the bridge particles (zero elsewhere); uncoupled: (n, 3) or None."""
+        if g is not None and self.coupled:
+            full = np.zeros((self.state.n, 3))
+            full[self.bridge] = np.asarray(g, dtype=float).reshape(-1, 3)
+            full[self.clamped] = 0.0
+            g = full
+        vv.correct(self.state, self.dyn, self.dt, g)
 
     # ------------------------------------------------------------------ diagnostics
     def free_end_response(self) -> dict:
@@ -118,16 +178,23 @@ class Beam3D:
         return {"free_end/displacement": u.mean(axis=0), "free_end/rotation": float(rot.mean())}
 
     def sample(self) -> dict:
+        """Weighted energies (J; pure/overlap split by centre / bond midpoint in the zone), probes."""
         s = self.state
-        ke = s.kinetic_energy()
-        ie = self.dyn.elastic_energy(s) if self.dyn is not None else 0.0
+        ke_p = 0.5 * (self.wmass * np.sum(s.v**2, axis=1) + self.winertia * np.sum(s.w**2, axis=1))
+        if self.dyn is not None:
+            ie_b = self.dyn.field.energy(s.x, s.q)
+        else:
+            ie_b = np.zeros(self.bonds.m)
+        ke, ie = float(ke_p.sum()), float(ie_b.sum())
         u = s.x - self.x0
         vel = np.array([s.v[m, 0].mean() for _, m, _ in self.checkpoints])
         disp = np.array([u[m, 0].mean() for _, m, _ in self.checkpoints])
-        out = {"time": self.t, "step": self.step, "energy/kinetic": float(ke), "energy/internal": ie,
-               "energy/external_work": self.external_work, "energy/pure": float(ke + ie), "energy/overlap": 0.0,
-               "checkpoints/velocity": vel, "checkpoints/displacement": disp}
-        out.update(self.free_end_response())
+        overlap = float(ke_p[self.in_zone].sum() + ie_b[self.bond_in_zone].sum())
+        out = {"time": self.t, "step": self.step, "energy/kinetic": ke, "energy/internal": ie,
+               "energy/external_work": self.external_work, "energy/pure": ke + ie - overlap,
+               "energy/overlap": overlap, "checkpoints/velocity": vel, "checkpoints/displacement": disp}
+        if self.free_end:
+            out.update(self.free_end_response())
         return out
 
     def field_positions(self) -> np.ndarray:
@@ -144,7 +211,8 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
 
     g, mat, dem = scene.geometry, scene.material, scene.dem
     L, D = g.length, g.diameter
-    domain = Cylinder(length=L, diameter=D)
+    x_lo, x_hi = scene.dem_extent
+    domain = Cylinder(length=x_hi - x_lo, diameter=D, origin=(x_lo, 0.0, 0.0))
     pk = pack(domain, mean_radius=dem.mean_radius, dispersion=dem.dispersion, seed=dem.seed,
               bond_gap=dem.bond_gap, progress=progress)
     x, radius, pairs = np.asarray(pk.positions, float), np.asarray(pk.radii, float), np.asarray(pk.bond_pairs, np.int64)
@@ -154,16 +222,17 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
         new_index = np.cumsum(keep) - 1
         x, radius, pairs = x[keep], radius[keep], new_index[pairs]
         log.info("dropped %d unbonded particles", int((~keep).sum()))
-    volume = math.pi * D**2 / 4 * L
+    volume = math.pi * D**2 / 4 * (x_hi - x_lo)
     density = mat.rho * volume / float(np.sum(4.0 / 3.0 * math.pi * radius**3))
     state = ParticleState.from_spheres(x, radius, density)
     bonds = BondSet.from_positions(x, radius, pairs, dem.E_mu, dem.r_mu, dem.nu_mu)
     layer = 2.0 * dem.mean_radius
+    tol = 1e-9 * L
     clamped = np.zeros(state.n, bool)
-    if "left" in scene.bc.clamped:
-        clamped |= x[:, 0] < layer
-    if "right" in scene.bc.clamped:
-        clamped |= x[:, 0] > L - layer
+    if "left" in scene.bc.clamped and abs(x_lo) < tol:
+        clamped |= x[:, 0] < x_lo + layer
+    if "right" in scene.bc.clamped and abs(x_hi - L) < tol:
+        clamped |= x[:, 0] > x_hi - layer
     loaded = np.flatnonzero(x[:, 0] > L - layer)
     if loaded.size == 0:
         raise SceneError("dem.mean_radius", dem.mean_radius, "small enough that particles lie at the free end")
@@ -179,16 +248,49 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
         share = np.cross(np.array([1.0, 0.0, 0.0]), r) / np.sum(r * r)
     if ld.kind == "velocity":
         state.v[:, 0] = ld.magnitude
+    weights = _bridge_weights(scene, x, pairs) if scene.model == "coupled" else {}
+    if weights and np.any(clamped[weights["bridge"]]):
+        raise SceneError("bc.clamped", list(scene.bc.clamped), "a clamped end cannot lie in the bridging zone")
     cps = []
-    specified = [(c.name, c.model, c.x) for c in scene.outputs.checkpoints] or [
+    specified = [(c.name, c.model, c.x) for c in scene.outputs.checkpoints] or (
+        default_checkpoints(scene) if scene.model == "coupled" else None) or [
         ("CnemCheckPoint", "cnem", 0.25 * L), ("OverlapCnemCheckPoint", "cnem", 0.5 * L),
         ("OverlapDemCheckPoint", "dem", 0.5 * L), ("DemCheckPoint", "dem", 0.75 * L)]
-    for name, _model, xc in specified:
+    for name, model, xc in specified:
+        if scene.model == "coupled" and model != "dem":
+            continue
         slab = np.abs(x[:, 0] - xc) < dem.mean_radius
         if slab.any():
             cps.append((name, slab, float(xc)))
     log.info("beam: %d particles, %d bonds (coordination %.2f), compactness %.3f, %d clamped, %d loaded",
              state.n, bonds.m, 2 * bonds.m / state.n, float(np.sum(4 / 3 * math.pi * radius**3)) / volume,
              int(clamped.sum()), loaded.size)
+    if weights:
+        log.info("bridging: %d bridge particles, %d particles and %d bonds in the zone, alpha_D in [%.3g, %.3g]",
+                 weights["bridge"].size, int(weights["in_zone"].sum()), int(weights["bond_in_zone"].sum()),
+                 float(weights["w_particle"].min()), float(weights["w_particle"].max()))
     return Beam3D(role="dem", scene=scene, state=state, bonds=bonds, clamped=clamped, loaded=loaded,
-                  load_dir=share, checkpoints=cps, x0=x.copy())
+                  load_dir=share, checkpoints=cps, x0=x.copy(), **weights)
+
+
+def _bridge_weights(scene: Scene, x: np.ndarray, pairs: np.ndarray) -> dict:
+    """The DEM's bridging-domain weights alpha_D = 1 - alpha(s), s = (x - b0) / L_B.
+
+    Particle masses, inertias and loads at the centre, bonds at the bond midpoint
+    (action = reaction, energy conserving: PHYSICS.md section 3). The DEM lies in
+    [b0, L], so s is clipped below at 0 (a centre can only sit on b0 by round-off).
+    Bridge dofs: centres in [b0, b1 + 2 R_mean] (their support meets the zone).
+    """
+    from common.numerics.weights import continuum_weight
+
+    b0, b1 = scene.bridge
+    cp = scene.coupling
+
+    def alpha_d(pos):
+        s = np.maximum((pos - b0) / (b1 - b0), 0.0)
+        return 1.0 - continuum_weight(s, cp.weight, cp.eps, cp.alpha)
+
+    xm = 0.5 * (x[pairs[:, 0], 0] + x[pairs[:, 1], 0])
+    bridge = np.flatnonzero((x[:, 0] >= b0) & (x[:, 0] <= b1 + 2.0 * scene.dem.mean_radius))
+    return {"w_particle": alpha_d(x[:, 0]), "w_bond": alpha_d(xm), "bridge": bridge.astype(np.int64),
+            "in_zone": (x[:, 0] >= b0) & (x[:, 0] <= b1), "bond_in_zone": (xm >= b0) & (xm <= b1)}

@@ -14,6 +14,8 @@ import numpy as np
 from common.io.scene import Scene
 from common.numerics.timestep import choose_dt, n_steps_for
 from interface_server.coupling import Coupler, SideData
+from interface_server.coupling3d import Coupler3D
+from interface_server.server import build_coupler
 
 
 @dataclass
@@ -22,7 +24,7 @@ class LocalRun:
 
     dt: float
     n_steps: int
-    coupler: Coupler | None
+    coupler: Coupler | Coupler3D | None
     samples: dict = field(default_factory=dict)  # role -> list of sample dicts
     residual: list = field(default_factory=list)  # max |constraint residual| after correction, m/s
 
@@ -47,16 +49,20 @@ def run_local(scene: Scene, engines: dict, n_steps: int | None = None, record_ev
     if coupled:
         cp = scene.coupling
         sides = {r: SideData.from_message(r, e.bridge_description()) for r, e in engines.items()}
-        coupler = Coupler(sides["cnem"], sides["dem"], scene.bridge, cp.h_B, cp.junction_length, dt)
+        coupler = build_coupler(scene, sides["cnem"], sides["dem"], dt)
     for e in engines.values():
         e.start(dt)
     run = LocalRun(dt, n, coupler, {r: [e.sample()] for r, e in engines.items()})
     for step in range(1, n + 1):
         v = {r: e.predict() for r, e in engines.items()}
         if coupled:
-            res = coupler.solve(v["cnem"][:, 0], v["dem"][:, 0])
-            engines["cnem"].correct(res["g_cnem"].reshape(-1, 1))
-            engines["dem"].correct(res["g_dem"].reshape(-1, 1))
+            dim = v["cnem"].shape[1]
+            if dim == 1:
+                res = coupler.solve(v["cnem"][:, 0], v["dem"][:, 0])
+            else:
+                res = coupler.solve(v["cnem"], v["dem"])
+            engines["cnem"].correct(res["g_cnem"].reshape(-1, dim))
+            engines["dem"].correct(res["g_dem"].reshape(-1, dim))
             run.residual.append(res["residual"])
         else:
             for e in engines.values():

@@ -19,9 +19,17 @@ from common.transport import protocol as P
 from common.numerics.timestep import choose_dt, n_steps_for
 from common.transport.participant import PROGRESS_PERIOD, ParticipantArgs
 from common.transport.session import Transport
-from interface_server.coupling import Coupler, SideData
+from interface_server.coupling import SideData
+from interface_server.coupling3d import Circle, make_coupler
 
 log = logging.getLogger(__name__)
+
+
+def build_coupler(scene, cnem: SideData, dem: SideData, dt: float):
+    """The scene's coupler: 1D, or 3D with the beam's circular section of radius D/2."""
+    cp = scene.coupling
+    options = {"section": Circle(0.5 * scene.geometry.diameter)} if scene.dim == 3 else {}
+    return make_coupler(cnem, dem, scene.bridge, cp.h_B, cp.junction_length, dt, **options)
 
 
 def _collect_hellos(tr: Transport, timeout: float) -> dict[str, dict]:
@@ -61,7 +69,7 @@ def main(args: ParticipantArgs) -> None:
             n_steps = n_steps_for(scene, dt)
             cp = scene.coupling
             t0 = time.perf_counter()
-            coupler = Coupler(sides["cnem"], sides["dem"], scene.bridge, cp.h_B, cp.junction_length, dt)
+            coupler = build_coupler(scene, sides["cnem"], sides["dem"], dt)
             setup_s = time.perf_counter() - t0
             info = {"cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
                     "energy_scale": sum(float(hellos[r].get("energy_scale", 0.0)) for r in P.SOLVER_ROLES)}
@@ -73,7 +81,7 @@ def main(args: ParticipantArgs) -> None:
             out = ResultFile(args.out_dir / "interface.h5", "interface", {
                 "role": "interface", "run_id": args.run_id, "dt": dt, "n_steps": n_steps, "model": scene.model,
                 "dim": scene.dim, "cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
-                "h_B": float(np.diff(coupler.x_B).mean()), "l": coupler.l, "L_B": cp.L_B,
+                "h_B": float(np.diff(coupler.x_B).mean()) if scene.dim == 1 else float(coupler.h_B), "l": coupler.l, "L_B": cp.L_B,
                 "dt_crit_dem": sides["dem"].dt_crit, "dt_crit_cnem": sides["cnem"].dt_crit,
                 "setup_s": setup_s, "scene": scene.text})
             out.static("mediator/x", coupler.x_B)
@@ -81,7 +89,7 @@ def main(args: ParticipantArgs) -> None:
                 out.series(name)
             out.series("step", (), "i8")
             out.series("multipliers/time")
-            out.series("multipliers/lambda", (coupler.n_mediator,))
+            out.series("multipliers/lambda", (coupler.n_mediator,) if scene.dim == 1 else (coupler.n_mediator, 3))
             out.start()
 
             shapes = {r: (sides[r].ids.size, sides[r].positions.shape[1]) for r in P.SOLVER_ROLES}
@@ -96,7 +104,10 @@ def main(args: ParticipantArgs) -> None:
                         msg = tr.recv(P.to_interface(role))
                     msg = P.expect(msg, ("step",), role)
                     v[role] = P.check_vector(msg, "v", n, shapes[role], role)
-                res = coupler.solve(v["cnem"][:, 0], v["dem"][:, 0])
+                if scene.dim == 1:
+                    res = coupler.solve(v["cnem"][:, 0], v["dem"][:, 0])
+                else:
+                    res = coupler.solve(v["cnem"], v["dem"])
                 tr.publish(P.to_solver("cnem"), P.corr(n, res["g_cnem"].reshape(shapes["cnem"])))
                 tr.publish(P.to_solver("dem"), P.corr(n, res["g_dem"].reshape(shapes["dem"])))
                 t = n * dt

@@ -428,8 +428,6 @@ def _check_consistency(s: Scene) -> None:
     if s.dim == 1 and s.load.kind in ("transverse", "torque"):
         raise SceneError("load.kind", s.load.kind, "packet, step, velocity or none in 1D")
     if s.dim == 3:
-        if s.model == "coupled":
-            raise SceneError("model", s.model, "dem or cnem for 3D scenes (the 3D coupling is not built yet)")
         if s.load.kind == "packet":
             raise SceneError("load.kind", s.load.kind, "step, transverse, torque, velocity or none in 3D")
         if s.dem.mean_radius > s.geometry.diameter / 6:
