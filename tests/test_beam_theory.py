@@ -30,3 +30,12 @@ def test_dominant_frequency_of_a_noisy_step_response():
     # 0.1 %: the windowed, zero-padded peak with parabolic interpolation on 7 periods
     assert dominant_frequency(t, y) == pytest.approx(14351.0, rel=1e-3)
     assert dominant_frequency(t[:8], y[:8]) is None
+
+
+def test_dominant_frequency_on_two_periods_with_harmonics():
+    """A step response with its odd harmonics (a fixed-free bar), only two periods long."""
+    t = np.linspace(0.0, 2.0 / 1606.0, 3000)
+    w = 2 * np.pi * 1606.0
+    y = 5.85e-4 * (1 - np.cos(w * t)) + 2e-5 * np.cos(3 * w * t) + 1e-5 * np.sin(5 * w * t)
+    assert dominant_frequency(t, y, refine=False) != pytest.approx(1606.0, rel=5e-3)  # the short-record bias
+    assert dominant_frequency(t, y) == pytest.approx(1606.0, rel=2e-3)  # the fit removes it

@@ -36,11 +36,15 @@ def beam_theory(kind: str, magnitude: float, length: float, diameter: float, E: 
     return out
 
 
-def dominant_frequency(t: np.ndarray, y: np.ndarray, pad: int = 16) -> float | None:
-    """Frequency (Hz) of the largest spectral peak of y(t) - mean, by a zero-padded FFT with a
-    Hann window and parabolic interpolation of the log-magnitude around the peak.
+def dominant_frequency(t: np.ndarray, y: np.ndarray, pad: int = 16, refine: bool = True) -> float | None:
+    """Frequency (Hz) of the dominant oscillation of y(t).
 
-    Needs a uniformly sampled record of a few periods at least; None if it is too short.
+    First the largest spectral peak of y - mean (zero-padded FFT, Hann window, parabolic
+    interpolation of the log-magnitude); then, with ``refine``, the frequency of the least-squares
+    fit y ~ a + b cos(w t) + c sin(w t) searched within +-20 % of it. The fit is what makes a record
+    of only two or three periods usable: the windowed peak of so short a record is biased by a
+    fraction of a per cent (measured -0.67 % on two periods with harmonics, -0.12 % on three of a
+    clean sinusoid; the fit: +0.08 % and 1e-9). None if the record is too short.
     """
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -56,4 +60,20 @@ def dominant_frequency(t: np.ndarray, y: np.ndarray, pad: int = 16) -> float | N
         return None
     a, b, c = np.log(spec[k - 1] + 1e-300), np.log(spec[k]), np.log(spec[k + 1] + 1e-300)
     shift = 0.5 * (a - c) / (a - 2 * b + c) if (a - 2 * b + c) != 0 else 0.0
-    return float((k + shift) / (n * dt))
+    f_fft = float((k + shift) / (n * dt))
+    if not refine:
+        return f_fft
+    from scipy.optimize import minimize_scalar
+
+    tt = t - t[0]
+
+    def misfit(f):
+        w = 2 * math.pi * f
+        basis = np.stack([np.ones_like(tt), np.cos(w * tt), np.sin(w * tt)], axis=1)
+        coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
+        r = y - basis @ coef
+        return float(r @ r)
+
+    res = minimize_scalar(misfit, bounds=(0.8 * f_fft, 1.2 * f_fft), method="bounded",
+                          options={"xatol": 1e-7 * f_fft})
+    return float(res.x) if res.success else f_fft
