@@ -54,7 +54,7 @@ import scipy.sparse.linalg as spla
 
 from common.errors import SceneError, SolverError
 from common.io.scene import Scene
-from common.numerics.beam_theory import beam_theory
+from common.numerics.beam_theory import energy_scale, scene_theory
 from common.numerics.nn3d import Triangulation
 from common.numerics.model1d import default_checkpoints
 from common.numerics.scni import NodalIntegration, _elastic, lame, lumped_mass, scni, stiffness
@@ -80,8 +80,7 @@ _EX = np.array([1.0, 0.0, 0.0])
 
 def theory(scene: Scene) -> dict:
     """Static free-end response and first frequency of the scene's fixed-free beam (VALIDATION.md)."""
-    g, m, ld = scene.geometry, scene.material, scene.load
-    return beam_theory(ld.kind, ld.magnitude, g.length, g.diameter, m.E, m.nu, m.rho)
+    return scene_theory(scene)
 
 
 def face_areas(tri: Triangulation, on_face: np.ndarray) -> np.ndarray:
@@ -213,11 +212,8 @@ class CnemBeam3D:
         return 2.0 / self.omega_max()
 
     def energy_scale(self) -> float:
-        th = theory(self.scene)
-        e0 = self.kinetic_energy()
-        if th["u_mean"] is not None:
-            e0 += abs(self.scene.load.magnitude * th["u_mean"]) * 2.0
-        return float(e0)
+        """Initial kinetic energy plus twice the load's static work, J (blow-up detection)."""
+        return energy_scale(self.scene, self.kinetic_energy())
 
     def bridge_description(self) -> dict:
         """ids, positions (nb, 3) m, weighted nodal masses (nb,) kg, dt_crit s (weighted system), spacing m."""

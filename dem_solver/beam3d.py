@@ -26,7 +26,7 @@ import numpy as np
 
 from common.errors import SceneError
 from common.io.scene import Scene
-from common.numerics.beam_theory import beam_theory
+from common.numerics.beam_theory import energy_scale, scene_theory
 from common.numerics.model1d import default_checkpoints
 from dem_solver import integrator as vv
 from dem_solver.state import BondSet, ParticleState
@@ -36,8 +36,7 @@ log = logging.getLogger(__name__)
 
 def theory(scene: Scene) -> dict:
     """Static free-end response and first frequency of the scene's fixed-free beam (VALIDATION.md)."""
-    g, m, ld = scene.geometry, scene.material, scene.load
-    return beam_theory(ld.kind, ld.magnitude, g.length, g.diameter, m.E, m.nu, m.rho)
+    return scene_theory(scene)
 
 
 @dataclass
@@ -122,11 +121,8 @@ class Beam3D:
         return self._dt_crit
 
     def energy_scale(self) -> float:
-        th = theory(self.scene)
-        e0 = self.state.kinetic_energy()
-        if th["u_mean"] is not None:
-            e0 += abs(self.scene.load.magnitude * th["u_mean"]) * 2.0
-        return float(e0)
+        """Initial kinetic energy plus twice the load's static work, J (blow-up detection)."""
+        return energy_scale(self.scene, self.state.kinetic_energy())
 
     def bridge_description(self) -> dict:
         """ids, positions (nb, 3) m, weighted masses (nb,) kg, dt_crit s (weighted system), spacing m."""

@@ -36,6 +36,20 @@ def beam_theory(kind: str, magnitude: float, length: float, diameter: float, E: 
     return out
 
 
+def scene_theory(scene) -> dict:
+    """:func:`beam_theory` of a Scene's geometry, material and load."""
+    g, m, ld = scene.geometry, scene.material, scene.load
+    return beam_theory(ld.kind, ld.magnitude, g.length, g.diameter, m.E, m.nu, m.rho)
+
+
+def energy_scale(scene, kinetic: float) -> float:
+    """The energy a beam can be expected to hold, J (blow-up detection): its initial kinetic
+    energy plus twice the static work of the load, |F u_static| (or |T theta_static|)."""
+    th = scene_theory(scene)
+    extra = 2.0 * abs(scene.load.magnitude * th["u_mean"]) if th["u_mean"] is not None else 0.0
+    return float(kinetic + extra)
+
+
 def dominant_frequency(t: np.ndarray, y: np.ndarray, pad: int = 16, refine: bool = True) -> float | None:
     """Frequency (Hz) of the dominant oscillation of y(t).
 
