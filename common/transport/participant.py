@@ -127,7 +127,7 @@ def run_solver(engine: Engine, scene: Scene, run_id: str, out_dir: Path, *, list
             log.info("%s: %d dofs, dt = %.4g s, %d steps%s", role, engine.n_dofs, dt, n_steps,
                      "" if not coupled else f", {len(bridge_ids)} bridge dofs")
             recorder = Recorder(out_dir / f"{role}.h5", engine, scene, run_id, dt, n_steps, {}, energy_scale)
-            nb = engine.bridge_description()["ids"].size if coupled else 0
+            nb = len(bridge_ids) if coupled else 0  # from the handshake: the description (dt_crit) is costly in 3D
             last_progress = 0.0
             for n in range(1, n_steps + 1):
                 v = engine.predict()
