@@ -20,17 +20,22 @@ import numpy as np
 SIZES = (5000, 20000, 80000)
 
 
-def _measure_one(n: int, steps: int) -> dict:
-    from dem_solver import integrator as vv
+def _cylinder_packing(n: int):
     from dem_solver.geometry import Cylinder
     from dem_solver.packing import pack
-    from dem_solver.state import BondSet, ParticleState
 
     # a slender cylinder (L = 5 D) holding about n particles of radius 1 mm
     r = 1e-3
     vol = n * 4 / 3 * math.pi * r**3 * 1.0625 / 0.63
     D = (4 * vol / (5 * math.pi)) ** (1 / 3)
-    pk = pack(Cylinder(length=5 * D, diameter=D), n_particles=n, seed=0, bond_gap=0.01, progress=False)
+    return pack(Cylinder(length=5 * D, diameter=D), n_particles=n, seed=0, bond_gap=0.01, progress=False)
+
+
+def _measure_one(n: int, steps: int) -> dict:
+    from dem_solver import integrator as vv
+    from dem_solver.state import BondSet, ParticleState
+
+    pk = _cylinder_packing(n)
     x, rad = pk.positions, pk.radii
     state = ParticleState.from_spheres(x, rad, 2200.0 / 0.63)
     bonds = BondSet.from_positions(x, rad, pk.bond_pairs, 247.2e9, 0.6987, 0.3)
@@ -64,13 +69,39 @@ def _measure_one(n: int, steps: int) -> dict:
     return out
 
 
-def bench_dem(sizes=SIZES, steps: int = 50) -> list[dict]:
-    """One subprocess per size; returns the rows (see the module docstring)."""
+def _lammps_one(n: int, steps: int, python: str) -> dict:
+    """LAMMPS bpm/rotational on the same particles and bonds, under ``python`` (a venv with lammps)."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    pk = _cylinder_packing(n)
+    path = Path(tempfile.mkdtemp()) / "pack.npz"
+    np.savez(path, x=pk.positions, r=pk.radii, pairs=pk.bond_pairs)
+    lib = str(Path(python).absolute().parent.parent / "lib")  # the venv of that Python (not resolved: venvs link)
+    env = {**os.environ, "LD_LIBRARY_PATH": lib + os.pathsep + os.environ.get("LD_LIBRARY_PATH", "")}
+    script = Path(__file__).with_name("bench_lammps.py")
+    res = subprocess.run([python, str(script), str(path), str(steps)], capture_output=True, text=True, env=env,
+                         check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def bench_dem(sizes=SIZES, steps: int = 50, lammps_python: str | None = None) -> list[dict]:
+    """One subprocess per size; returns the rows (see the module docstring).
+
+    With ``lammps_python``, LAMMPS ``bond_style bpm/rotational`` is timed on the same particles
+    and bonds in the same run, and ``lammps_ratio`` = LAMMPS step time / our serial step time.
+    """
     rows = []
     for n in sizes:
         res = subprocess.run([sys.executable, "-m", "dem_solver.bench", "--one", str(n), "--steps", str(steps)],
                              capture_output=True, text=True, check=True)
-        rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+        row = json.loads(res.stdout.strip().splitlines()[-1])
+        if lammps_python:
+            lmp = _lammps_one(n, steps, lammps_python)
+            row.update({k: lmp[k] for k in ("lammps_step_ms", "lammps_bond_updates_per_s")})
+            row["lammps_ratio"] = lmp["lammps_step_ms"] / row["serial_step_ms"]
+        rows.append(row)
     return rows
 
 
@@ -89,6 +120,13 @@ def format_table(rows: list[dict]) -> str:
         lines.append(f"{r['particles']:9d}  {r['bonds']:7d}  {r['serial_step_ms']:16.2f}  {r['parallel_step_ms']:18.2f}"
                      f"  {r['parallel_speedup']:8.2f}  {r['serial_bond_updates_per_s'] / 1e6:30.2f}  "
                      f"{r['peak_rss_MiB']:12.0f}  {r['peak_rss_per_particle_KiB']:12.2f}")
+    if any("lammps_step_ms" in r for r in rows):
+        lines.append("")
+        lines.append("particles  LAMMPS bpm/rotational step ms  M bond updates/s/core  LAMMPS / this (step time)")
+        for r in rows:
+            if "lammps_step_ms" in r:
+                lines.append(f"{r['particles']:9d}  {r['lammps_step_ms']:29.2f}  {r['lammps_bond_updates_per_s'] / 1e6:21.2f}"
+                             f"  {r['lammps_ratio']:25.2f}")
     if len(rows) >= 2:
         lines.append(f"fitted growth exponent of the serial step time: {growth_exponent(rows):.2f} (linear = 1)")
     return "\n".join(lines)
@@ -102,11 +140,13 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--sizes", type=str, default=",".join(map(str, SIZES)))
     p.add_argument("--json", action="store_true")
+    p.add_argument("--lammps", default=None, metavar="PYTHON",
+                   help="a Python with the lammps wheel (pip install 'lammps[mpi]'): time it on the same system")
     a = p.parse_args(argv)
     if a.one:
         print(json.dumps(_measure_one(a.one, a.steps)))
         return 0
-    rows = bench_dem(tuple(int(s) for s in a.sizes.split(",")), a.steps)
+    rows = bench_dem(tuple(int(s) for s in a.sizes.split(",")), a.steps, a.lammps)
     print(json.dumps(rows, indent=2) if a.json else format_table(rows))
     return 0
 

@@ -120,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=None)
     b.add_argument("--sizes", default=None, help="comma-separated problem sizes (solver benchmarks)")
     b.add_argument("--json", action="store_true")
+    b.add_argument("--lammps", default=None, metavar="PYTHON", help="dem: also time LAMMPS under this Python")
     return p
 
 
@@ -257,7 +258,8 @@ def _cmd_bench(a) -> int:
     found = {ep.name: ep for ep in entry_points(group="bdcouple.benchmarks")}
     if a.what not in found:
         raise BdcoupleError(f"unknown benchmark '{a.what}': transport, " + ", ".join(sorted(found)))
-    argv = (["--steps", str(a.steps)] if a.steps else []) + (["--sizes", a.sizes] if a.sizes else [])
+    argv = (["--steps", str(a.steps)] if a.steps else []) + (["--sizes", a.sizes] if a.sizes else []) + (
+        ["--lammps", a.lammps] if a.lammps else [])
     return found[a.what].load()(argv + (["--json"] if a.json else []))
 
 
