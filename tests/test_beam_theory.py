@@ -39,3 +39,18 @@ def test_dominant_frequency_on_two_periods_with_harmonics():
     y = 5.85e-4 * (1 - np.cos(w * t)) + 2e-5 * np.cos(3 * w * t) + 1e-5 * np.sin(5 * w * t)
     assert dominant_frequency(t, y, refine=False) != pytest.approx(1606.0, rel=5e-3)  # the short-record bias
     assert dominant_frequency(t, y) == pytest.approx(1606.0, rel=2e-3)  # the fit removes it
+
+
+def test_response_metrics_average_over_whole_periods():
+    """A step response recorded over 3.4 periods: the mean over whole periods is the static value."""
+    from common.numerics.beam_theory import response_along_load, response_metrics
+
+    t = np.linspace(0.0, 3.4 / 14351.0, 4000)
+    u = 4.4e-6 * (1 - np.cos(2 * np.pi * 14351.0 * t))
+    disp = np.stack([u, 0 * u, 0 * u], axis=1)
+    y = response_along_load("step", disp, None)
+    m = response_metrics(t, y)
+    assert m["u_mean_periods"] == 3
+    assert m["u_mean"] == pytest.approx(4.4e-6, rel=2e-3)  # sampling of the last period's end: ~1/4000
+    assert abs(np.mean(u) / 4.4e-6 - 1) > 0.02  # the plain mean over 3.4 periods is biased
+    assert response_along_load("torque", disp, np.ones(3)) is not None and response_along_load("step", None, None) is None

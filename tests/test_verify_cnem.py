@@ -5,14 +5,12 @@ next to theory and assert the project's goals (means within 3 %, f0 within 2 %).
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
 from cnem_solver.beam3d import build_beam
 from common.io.scene import load_scene
-from common.numerics.beam_theory import beam_theory, dominant_frequency
+from common.numerics.beam_theory import beam_theory, response_along_load, response_metrics
 from interface_server.local import run_local
 
 pytestmark = pytest.mark.slow
@@ -29,14 +27,10 @@ def _measure(name: str, h: str, periods: float = 3.0) -> dict:
                               "outputs.interval=1"])
     eng = build_beam(scene, stabilisation=scene.cnem.stabilisation, mass=scene.cnem.mass)
     run = run_local(scene, {"cnem": eng})
-    t = run.series("cnem", "time")
-    if ld.kind == "torque":
-        y = run.series("cnem", "free_end/rotation")
-    else:
-        y = run.series("cnem", "free_end/displacement")[:, 1 if ld.kind == "transverse" else 0]
-    f0 = dominant_frequency(t, y)
-    sel = t <= t[0] + math.floor((t[-1] - t[0]) * f0) / f0
-    u = float(np.mean(y[sel]))
+    y = response_along_load(ld.kind, run.series("cnem", "free_end/displacement"),
+                            run.series("cnem", "free_end/rotation"))
+    res = response_metrics(run.series("cnem", "time"), y)
+    f0, u = res["f0"], res["u_mean"]
     return {"scene": name, "h": h, "nodes": eng.n_dofs, "u_mean": u, "theory_u": th["u_mean"], "f0": f0,
             "theory_f0": th["f0"], "u_err": u / th["u_mean"] - 1, "f0_err": f0 / th["f0"] - 1}
 

@@ -7,14 +7,12 @@ fit a 2-core, 24 GiB machine (env BDCOUPLE_VERIFY_RADIUS overrides it).
 """
 from __future__ import annotations
 
-import math
 import os
 
-import numpy as np
 import pytest
 
 from common.io.scene import load_scene
-from common.numerics.beam_theory import beam_theory, dominant_frequency
+from common.numerics.beam_theory import beam_theory, response_along_load, response_metrics
 from dem_solver.beam3d import build_beam
 from interface_server.local import run_local
 
@@ -32,12 +30,10 @@ def measure(name: str, radius: str, periods: float = 3.0, record_every: int = 5)
     scene = load_scene(name, [f"dem.mean_radius={radius}", f"time.duration={periods / th['f0']}"])
     beam = build_beam(scene, progress=True)
     run = run_local(scene, {"dem": beam}, record_every=record_every)
-    t = run.series("dem", "time")
-    y = (run.series("dem", "free_end/rotation") if ld.kind == "torque"
-         else run.series("dem", "free_end/displacement")[:, 1 if ld.kind == "transverse" else 0])
-    f0 = dominant_frequency(t, y)
-    sel = t <= t[0] + math.floor((t[-1] - t[0]) * f0) / f0
-    u = float(np.mean(y[sel]))
+    y = response_along_load(ld.kind, run.series("dem", "free_end/displacement"),
+                            run.series("dem", "free_end/rotation"))
+    res = response_metrics(run.series("dem", "time"), y)
+    f0, u = res["f0"], res["u_mean"]
     return {"scene": name, "radius": radius, "particles": beam.n_dofs, "u_mean": u, "theory_u": th["u_mean"],
             "f0": f0, "theory_f0": th["f0"], "u_err": u / th["u_mean"] - 1, "f0_err": f0 / th["f0"] - 1,
             "steps": run.n_steps}

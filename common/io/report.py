@@ -825,7 +825,7 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
     and u_mean its time mean over the whole periods of f0 that the run holds.
     """
     from common.io.scene import loads_scene
-    from common.numerics.beam_theory import beam_theory, dominant_frequency
+    from common.numerics.beam_theory import beam_theory, response_along_load, response_metrics
 
     text = run.get("scene") or next((run[r]["attrs"].get("scene") for r in solver_roles if run[r]["attrs"].get("scene")),
                                     None)
@@ -846,23 +846,11 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
     if d is None:
         return out
     t = _array(d, "time")
-    if ld.kind == "torque":
-        y = _array(d, "free_end/rotation")
-    else:
-        disp = _array(d, "free_end/displacement")
-        y = None if disp is None else disp[:, 1 if ld.kind == "transverse" else 0]
+    y = response_along_load(ld.kind, _array(d, "free_end/displacement"), _array(d, "free_end/rotation"))
     if t is None or y is None:
         return out
-    f0 = dominant_frequency(t, y)
-    out["f0"] = f0
-    # mean over whole periods of f0 (a partial period biases it by up to ~the amplitude / periods)
-    sel = np.ones(t.size, bool)
-    if f0 is not None and f0 > 0:
-        n_periods = int(np.floor((t[-1] - t[0]) * f0))
-        if n_periods >= 1:
-            sel = t <= t[0] + n_periods / f0
-            out["u_mean_periods"] = n_periods
-    out["u_mean"] = float(np.mean(y[sel]))
+    m_ = response_metrics(t, y)
+    out.update({k: v for k, v in m_.items() if v is not None})
     return out
 
 

@@ -50,6 +50,32 @@ def energy_scale(scene, kinetic: float) -> float:
     return float(kinetic + extra)
 
 
+def response_along_load(kind: str, displacement: np.ndarray | None, rotation: np.ndarray | None):
+    """The free-end response a load produces: the rotation about x (``torque``), else the mean
+    displacement along the load (y for ``transverse``, x otherwise); None if it was not recorded."""
+    if kind == "torque":
+        return rotation
+    if displacement is None:
+        return None
+    return np.asarray(displacement)[:, 1 if kind == "transverse" else 0]
+
+
+def response_metrics(t: np.ndarray, y: np.ndarray) -> dict:
+    """``f0`` (Hz, :func:`dominant_frequency`), ``u_mean`` (time mean over the whole periods of f0
+    the record holds: a partial period biases it by up to the amplitude over the period count) and
+    ``u_mean_periods``."""
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    f0 = dominant_frequency(t, y)
+    sel = np.ones(t.size, bool)
+    periods = None
+    if f0 is not None and f0 > 0:
+        n = int(np.floor((t[-1] - t[0]) * f0))
+        if n >= 1:
+            sel = t <= t[0] + n / f0
+            periods = n
+    return {"f0": f0, "u_mean": float(np.mean(y[sel])), "u_mean_periods": periods}
+
+
 def dominant_frequency(t: np.ndarray, y: np.ndarray, pad: int = 16, refine: bool = True) -> float | None:
     """Frequency (Hz) of the dominant oscillation of y(t).
 
