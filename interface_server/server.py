@@ -17,7 +17,7 @@ from common.errors import ProtocolError, TransportTimeout
 from common.io.results import ResultFile
 from common.transport import protocol as P
 from common.numerics.timestep import choose_dt, n_steps_for
-from common.transport.participant import PROGRESS_PERIOD, ParticipantArgs
+from common.transport.participant import PROGRESS_PERIOD, ParticipantArgs, StepClock
 from common.transport.session import Transport
 from interface_server.coupling import SideData
 from interface_server.coupling3d import Circle, make_coupler
@@ -95,7 +95,9 @@ def main(args: ParticipantArgs) -> None:
             shapes = {r: (sides[r].ids.size, sides[r].positions.shape[1]) for r in P.SOLVER_ROLES}
             last_progress = 0.0
             seen_repeat_hello = set()
+            clock = StepClock(("wait", "solve", "publish", "output"))
             for n in range(1, n_steps + 1):
+                clock.lap()
                 v = {}
                 for role in P.SOLVER_ROLES:
                     msg = tr.recv(P.to_interface(role))
@@ -104,12 +106,15 @@ def main(args: ParticipantArgs) -> None:
                         msg = tr.recv(P.to_interface(role))
                     msg = P.expect(msg, ("step",), role)
                     v[role] = P.check_vector(msg, "v", n, shapes[role], role)
+                clock.lap("wait")
                 if scene.dim == 1:
                     res = coupler.solve(v["cnem"][:, 0], v["dem"][:, 0])
                 else:
                     res = coupler.solve(v["cnem"], v["dem"])
+                clock.lap("solve")
                 tr.publish(P.to_solver("cnem"), P.corr(n, res["g_cnem"].reshape(shapes["cnem"])))
                 tr.publish(P.to_solver("dem"), P.corr(n, res["g_dem"].reshape(shapes["dem"])))
+                clock.lap("publish")
                 t = n * dt
                 if n % scene.outputs.interval == 0 or n == n_steps:
                     out.append("time", t)
@@ -120,13 +125,14 @@ def main(args: ParticipantArgs) -> None:
                 if n % scene.outputs.field_interval == 0 or n == n_steps:
                     out.append("multipliers/time", t)
                     out.append("multipliers/lambda", res["lambda"])
+                clock.lap("output")
                 now = time.perf_counter()
                 if now - last_progress > PROGRESS_PERIOD or n == n_steps:
                     tr.publish(P.PROGRESS, P.progress("interface", n, n_steps, t))
                     last_progress = now
             for role in P.SOLVER_ROLES:
                 tr.publish(P.to_solver(role), P.stop("ok"))
-            out.close({"status": "ok", "wall_time_s": time.perf_counter() - t_wall})
+            out.close({"status": "ok", "wall_time_s": time.perf_counter() - t_wall, **clock.attrs(n_steps)})
         except BaseException as exc:
             reason = f"{type(exc).__name__}: {exc}"
             for role in P.SOLVER_ROLES:

@@ -144,12 +144,32 @@ def _cmd_run(a) -> int:
         else:
             keys = ("reflected_energy_fraction", "transmitted_energy_fraction", "trapped_energy_fraction",
                     "reflection_coefficient", "transmission_coefficient", "energy_drift",
-                    "max_constraint_residual", "cond_A", "steps", "wall_time_s")
+                    "max_constraint_residual", "cond_A", "u_mean", "theory_u_mean", "f0", "theory_f0",
+                    "steps", "wall_time_s")
             for k in keys:
                 if summary.get(k) is not None:
                     v = summary[k]
                     print(f"  {k:30s} {v:.6g}" if isinstance(v, float) else f"  {k:30s} {v}")
+            for line in _time_split_lines(summary.get("time_split")):
+                print(line)
     return code
+
+
+def _time_split_lines(ts: dict | None) -> list[str]:
+    """The report's per-process time split as a few readable lines."""
+    if not ts:
+        return []
+    lines = []
+    for role in ("dem", "cnem", "interface"):
+        if role not in ts:
+            continue
+        parts = ", ".join(f"{k[:-len('_fraction')]} {100 * v:.0f} %" for k, v in sorted(ts[role].items())
+                          if k.endswith("_fraction"))
+        lines.append(f"  time per step {role:9s}      {1e3 * ts[role]['step_s']:.3f} ms ({parts})")
+    if "coupling_overhead_fraction" in ts:
+        lines.append(f"  {'interface + messaging':30s} {100 * ts['coupling_overhead_fraction']:.1f} % of the step "
+                     f"(the {ts['slowest_solver']} process's wait)")
+    return lines
 
 
 def _cmd_participant(a) -> int:

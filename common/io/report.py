@@ -813,7 +813,43 @@ def summarize(run_dir) -> dict:
                                           else None)
     summary["cond_A"] = _finite_float(itf["attrs"].get("cond_A")) if itf is not None else None
     summary.update(_beam_metrics(run, solver_roles))
+    summary["time_split"] = _time_split(run)
     return _jsonable(summary)
+
+
+def _time_split(run: dict) -> dict | None:
+    """Where each process spent its step loop, per step (s), from the ``time_*_s`` attributes.
+
+    Per role: ``step_s`` (loop wall time / steps) and each part's share of it
+    (solvers: compute, exchange, output; interface: wait, solve, publish,
+    output).  A solver's ``exchange`` is the time from publishing its
+    predicted velocities to holding the correction: messaging, the interface
+    solve, and waiting for the other solver.  The slower solver waits for no
+    one, so for a coupled run ``coupling_overhead_fraction`` = min over the
+    solvers of exchange / loop is the share of the coupled step that the
+    interface and the messaging take (the issue's 15 % budget), and
+    ``interface_solve_fraction`` the interface's solve time over its loop.
+    None when no process file carries the attributes (older runs).
+    """
+    out: dict[str, Any] = {}
+    for role in run.get("roles", []):
+        a = run[role]["attrs"]
+        loop, steps = _finite_float(a.get("time_loop_s")), a.get("time_steps")
+        if loop is None or not steps:
+            continue
+        parts = {k[len("time_"):-len("_s")]: float(v) for k, v in a.items()
+                 if k.startswith("time_") and k.endswith("_s") and k != "time_loop_s"}
+        out[role] = {"step_s": loop / int(steps), "loop_s": loop,
+                     **{f"{k}_fraction": v / loop for k, v in parts.items() if loop > 0}}
+    if not out:
+        return None
+    solvers = [r for r in SOLVER_ROLES if r in out and "exchange_fraction" in out[r]]
+    if len(solvers) == 2:
+        out["coupling_overhead_fraction"] = min(out[r]["exchange_fraction"] for r in solvers)
+        out["slowest_solver"] = min(solvers, key=lambda r: out[r]["exchange_fraction"])
+    if "interface" in out and "solve_fraction" in out["interface"]:
+        out["interface_solve_fraction"] = out["interface"]["solve_fraction"]
+    return out
 
 
 def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:

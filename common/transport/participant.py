@@ -57,6 +57,34 @@ class Engine(Protocol):
     def field_positions(self) -> np.ndarray: ...
 
 
+class StepClock:
+    """Wall time of the step loop split into named parts (compute, exchange, output, ...).
+
+    ``lap(name)`` charges the time since the previous lap to ``name``; ``lap()``
+    restarts the stopwatch without charging (the progress message and the loop
+    overhead are left out, a few microseconds per step).  ``attrs(n)`` gives the
+    totals as results-file attributes ``time_<name>_s`` plus ``time_loop_s`` and
+    ``time_steps``, from which the report derives the per-process split.
+    """
+
+    def __init__(self, names):
+        self.totals = {k: 0.0 for k in names}
+        self._t = time.perf_counter()
+        self._start = self._t
+
+    def lap(self, name: str | None = None) -> None:
+        now = time.perf_counter()
+        if name is not None:
+            self.totals[name] += now - self._t
+        self._t = now
+
+    def attrs(self, n_steps: int) -> dict:
+        out = {f"time_{k}_s": v for k, v in self.totals.items()}
+        out["time_loop_s"] = time.perf_counter() - self._start
+        out["time_steps"] = int(n_steps)
+        return out
+
+
 class Recorder:
     """Writes an engine's samples to its results file at the scene's intervals, and watches for blow-up."""
 
@@ -129,23 +157,30 @@ def run_solver(engine: Engine, scene: Scene, run_id: str, out_dir: Path, *, list
             recorder = Recorder(out_dir / f"{role}.h5", engine, scene, run_id, dt, n_steps, {}, energy_scale)
             nb = len(bridge_ids) if coupled else 0  # from the handshake: the description (dt_crit) is costly in 3D
             last_progress = 0.0
+            clock = StepClock(("compute", "exchange", "output"))
             for n in range(1, n_steps + 1):
+                clock.lap()
                 v = engine.predict()
                 if coupled:
+                    clock.lap("compute")
                     tr.publish(P.to_interface(role), P.step(n, v))
                     msg = P.expect(tr.recv(P.to_solver(role)), ("corr",), "interface")
                     g = P.check_vector(msg, "g", n, (nb, v.shape[1]), "interface")
+                    clock.lap("exchange")
                     engine.correct(g)
+                    clock.lap("compute")
                 else:
                     engine.correct(None)
+                    clock.lap("compute")
                     now = time.perf_counter()
                     if now - last_progress > PROGRESS_PERIOD or n == n_steps:
                         tr.publish(P.PROGRESS, P.progress(role, n, n_steps, n * dt))
                         last_progress = now
                 recorder.record(n)
+                clock.lap("output")
             if coupled:
                 P.expect(tr.recv(P.to_solver(role)), ("stop",), "interface")
-            recorder.close("ok", wall_time_s=time.perf_counter() - t_wall)
+            recorder.close("ok", wall_time_s=time.perf_counter() - t_wall, **clock.attrs(n_steps))
         except BaseException as exc:
             if coupled:
                 try:
