@@ -52,9 +52,26 @@ def processes_of(run_dir: Path) -> dict[str, int]:
     return found
 
 
-def test_default_scene_end_to_end(tmp_path):
+def test_default_scene_is_the_coupled_paper_beam(tmp_path):
+    """The README's first command: the reduced paper beam, coupled, over the three real processes."""
     run = tmp_path / "run"
-    out = bdcouple("run", "--run-dir", str(run), "--no-progress")
+    out = bdcouple("run", "--run-dir", str(run), "--no-progress", "--report", timeout=900)
+    assert out.returncode == 0, out.stdout + out.stderr
+    s = summary(run)
+    assert s["scene"] == "paper-beam-reduced" and s["model"] == "coupled"
+    # ~10 particles across the diameter (R = 0.1 mm): measured +2.0 %; 4 % keeps a margin for other
+    # packings and still fails a coupling that loses or adds stiffness (the paper's coupled runs were ~5 % off)
+    assert s["u_mean"] == pytest.approx(s["theory_u_mean"], rel=0.04)
+    assert s["f0"] == pytest.approx(s["theory_f0"], rel=0.01)  # measured +0.04 %; the issue's 1 %
+    assert s["max_constraint_residual"] < 1e-10  # m/s, round-off on ~25 m/s velocities
+    assert s["energy_drift"] < 0.01  # the issue's 1 % bound for the coupled beam
+    assert (run / "report" / "free_end.png").exists()
+    assert "interface + messaging" in out.stdout  # the per-process time split is printed
+
+
+def test_packet_scene_end_to_end(tmp_path):
+    run = tmp_path / "run"
+    out = bdcouple("run", "chain1d-reflection", "--run-dir", str(run), "--no-progress")
     assert out.returncode == 0, out.stdout + out.stderr
     for name in ("run.h5", "dem.h5", "cnem.h5", "interface.h5", "scene.toml", "logs/dem.log"):
         assert (run / name).exists(), name

@@ -28,7 +28,7 @@ from common.errors import BdcoupleError
 
 log = logging.getLogger("bdcouple")
 
-DEFAULT_SCENE = "chain1d-reflection"
+DEFAULT_SCENE = "paper-beam-reduced"
 _FALLBACK_PARTICIPANTS = {  # used when the distribution's entry points are not installed (source checkout)
     "dem": "dem_solver.participant:main",
     "cnem": "cnem_solver.participant:main",

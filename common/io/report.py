@@ -1063,6 +1063,49 @@ def _plot_residual(run: dict, title: str, tf: tuple[float, str], path: Path, out
     _save(fig, path, out)
 
 
+def _plot_free_end(run: dict, roles: list[str], title: str, tf: tuple[float, str], path: Path,
+                   out: list[Path]) -> None:
+    """Free-end response along the load vs time (3D beams), its time mean, and the static theory value."""
+    m = _beam_metrics(run, roles)
+    if not m or m.get("theory_u_mean") is None:
+        log.info("not a 3D beam run: %s skipped", path.name)
+        return
+    from common.io.scene import loads_scene
+    from common.numerics.beam_theory import response_along_load
+
+    text = run.get("scene") or next((run[r]["attrs"].get("scene") for r in roles if run[r]["attrs"].get("scene")), "")
+    kind = loads_scene(text).load.kind
+    factor, tunit = tf
+    fig = _new_figure(9, 4.2)
+    ax = fig.subplots()
+    plotted = False
+    for r in roles:
+        d = _role_data(run, r)
+        t = _array(d, "time")
+        y = response_along_load(kind, _array(d, "free_end/displacement"), _array(d, "free_end/rotation"))
+        if t is None or y is None:
+            continue
+        n = min(len(t), len(y))
+        ax.plot(t[:n] / factor, y[:n], lw=1.2, label=f"{r} free end")
+        plotted = True
+    if not plotted:
+        log.info("no free-end history: %s skipped", path.name)
+        return
+    unit = "rad" if m.get("response") == "rotation" else "m"
+    ax.axhline(m["theory_u_mean"], color="k", ls="--", lw=1, label=f"static theory {m['theory_u_mean']:.4g} {unit}")
+    if m.get("u_mean") is not None:
+        ax.axhline(m["u_mean"], color="C3", ls=":", lw=1.2, label=f"time mean {m['u_mean']:.4g} {unit}")
+    f0 = m.get("f0")
+    ax.set_title(f"free-end {m.get('response', 'response')} along the load" +
+                 (f" (f0 = {f0:.5g} Hz, theory {m['theory_f0']:.5g} Hz)" if f0 else ""), fontsize=10)
+    ax.set_xlabel(f"time [{tunit}]")
+    ax.set_ylabel(f"{m.get('response', 'response')} [{unit}]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.suptitle(title)
+    _save(fig, path, out)
+
+
 def _plot_spacetime(run: dict, roles: list[str], title: str, path: Path, out: list[Path],
                     max_x: int = 1500, max_t: int = 1000) -> None:
     fields = []
@@ -1121,6 +1164,9 @@ def make_plots(run_dir, out_dir=None) -> list[Path]:
       to its initial value, divided by the energy_drift scale (-);
     * ``constraint_residual.png``: interface residual before/after the
       correction (m/s, log scale) vs time;
+    * ``free_end.png`` (3D beams): the free-end response along the load
+      (m, or rad for torsion) vs time per model, with its time mean and the
+      static theory value;
     * ``spacetime_velocity.png`` (1D runs with fields): velocity field with x
       (m) horizontal and t vertical, all models on one axis and one colour
       scale (a model drawn later covers the earlier one in the bridging zone),
@@ -1143,6 +1189,7 @@ def make_plots(run_dir, out_dir=None) -> list[Path]:
                       out_dir / "checkpoint_displacement.png", out)
     _plot_energy(run, roles, title, tf, out_dir / "energy.png", out)
     _plot_residual(run, title, tf, out_dir / "constraint_residual.png", out)
+    _plot_free_end(run, roles, title, tf, out_dir / "free_end.png", out)
     _plot_spacetime(run, roles, title, out_dir / "spacetime_velocity.png", out)
     return out
 
