@@ -151,3 +151,177 @@ def box_nodes(lengths, h: float, *, origin=(0.0, 0.0, 0.0), seed: int = 0, jitte
     left, right = on[:, 0] & (g[:, 0] == lo[0]), on[:, 0] & (g[:, 0] == hi[0])
     lateral = on[:, 1] | on[:, 2]
     return NodeSet(x=g, lateral=lateral, left=left, right=right, h=float(h), spacing_x=float(lengths[0] / cells[0]))
+
+
+# ---------------------------------------------------------------------- notched box
+NOTCH_SIDES = ("top", "both")
+
+
+@dataclass(frozen=True)
+class NotchedBox:
+    """The box [0, L] x [-W/2, W/2] x [-H/2, H/2] (m) less one or two through-slots (notches).
+
+    A slot spans the whole width (y) over x in [x_c - w/2, x_c + w/2] and goes ``depth`` into
+    the box from its top face z = H/2 (``sides = "top"``) or from both z = +-H/2
+    (``"both"``: a symmetric double-edge notch, no eccentricity in tension). A non-convex
+    domain: the Delaunay tetrahedralisation of its nodes also fills the slots, and
+    :func:`common.numerics.nn3d.carve` removes them again (the domain protocol: ``contains``,
+    ``on_boundary``, ``volume``, ``area``).
+    """
+
+    length: float
+    width: float
+    height: float
+    notch_x: float
+    notch_width: float
+    notch_depth: float
+    sides: str = "top"
+
+    def __post_init__(self):
+        L, W, H = self.length, self.width, self.height
+        if not (L > 0 and W > 0 and H > 0):
+            raise SolverError(f"a notched box needs length, width, height > 0, got {L!r}, {W!r}, {H!r}")
+        if self.sides not in NOTCH_SIDES:
+            raise SolverError(f"notch sides must be one of {NOTCH_SIDES}, got {self.sides!r}")
+        if not (self.notch_width > 0 and 0 < self.notch_x - 0.5 * self.notch_width
+                and self.notch_x + 0.5 * self.notch_width < L):
+            raise SolverError(f"the notch x in [{self.notch_x - 0.5 * self.notch_width:g}, "
+                              f"{self.notch_x + 0.5 * self.notch_width:g}] m must lie inside (0, {L:g}) m")
+        deep = H / 2 if self.sides == "both" else H
+        if not 0 < self.notch_depth < deep:
+            raise SolverError(f"the notch depth {self.notch_depth:g} m must lie in (0, {deep:g}) m "
+                              f"(a ligament must remain)")
+
+    @property
+    def x_range(self) -> tuple[float, float]:
+        return self.notch_x - 0.5 * self.notch_width, self.notch_x + 0.5 * self.notch_width
+
+    @property
+    def z_tip(self) -> float:
+        """z of the top notch's bottom face (the bottom notch's is -z_tip), m."""
+        return 0.5 * self.height - self.notch_depth
+
+    @property
+    def ligament(self) -> float:
+        """Height of the section under the notch(es), m."""
+        return self.height - self.notch_depth * (2 if self.sides == "both" else 1)
+
+    @property
+    def volume(self) -> float:
+        n = 2 if self.sides == "both" else 1
+        return self.length * self.width * self.height - n * self.notch_width * self.width * self.notch_depth
+
+    @property
+    def area(self) -> float:
+        L, W, H = self.length, self.width, self.height
+        n = 2 if self.sides == "both" else 1
+        # the slot removes w W of the top (bottom) face and adds 2 d W (side faces) and 2 d w (on y = +-W/2)
+        return 2 * (L * W + L * H + W * H) + n * (2 * self.notch_depth * W - 2 * self.notch_width * self.notch_depth)
+
+    def _in_notch(self, p: np.ndarray, tol: float) -> np.ndarray:
+        """Strictly inside a slot (farther than ``tol`` from its faces)."""
+        x1, x2 = self.x_range
+        zt = self.z_tip
+        inx = (p[:, 0] > x1 + tol) & (p[:, 0] < x2 - tol)
+        out = inx & (p[:, 2] > zt + tol)
+        if self.sides == "both":
+            out |= inx & (p[:, 2] < -zt - tol)
+        return out
+
+    def contains(self, p: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        """(m,) bool: in the closed domain, with ``tol`` (m) of slack."""
+        p = np.atleast_2d(p)
+        inbox = ((p[:, 0] >= -tol) & (p[:, 0] <= self.length + tol) & (np.abs(p[:, 1]) <= 0.5 * self.width + tol)
+                 & (np.abs(p[:, 2]) <= 0.5 * self.height + tol))
+        return inbox & ~self._in_notch(p, tol)
+
+    def on_boundary(self, p: np.ndarray, tol: float) -> np.ndarray:
+        """(m,) bool: within ``tol`` (m) of the domain's surface (and inside it)."""
+        p = np.atleast_2d(p)
+        return self.contains(p, tol) & ~self.contains_interior(p, tol)
+
+    def contains_interior(self, p: np.ndarray, tol: float) -> np.ndarray:
+        """(m,) bool: inside and farther than ``tol`` (m) from the surface."""
+        p = np.atleast_2d(p)
+        x1, x2 = self.x_range
+        zt = self.z_tip
+        inbox = ((p[:, 0] > tol) & (p[:, 0] < self.length - tol) & (np.abs(p[:, 1]) < 0.5 * self.width - tol)
+                 & (np.abs(p[:, 2]) < 0.5 * self.height - tol))
+        inx = (p[:, 0] > x1 - tol) & (p[:, 0] < x2 + tol)
+        near = inx & (p[:, 2] > zt - tol)
+        if self.sides == "both":
+            near |= inx & (p[:, 2] < -zt + tol)
+        return inbox & ~near
+
+    def pinned(self, p: np.ndarray, tol: float) -> np.ndarray:
+        """(m, 3) bool: coordinate i of point p lies on a domain face normal to axis i (keep it there)."""
+        x1, x2 = self.x_range
+        zt = self.z_tip
+        L, W, H = self.length, self.width, self.height
+        pin = np.zeros(p.shape, bool)
+        up = p[:, 2] >= zt - tol
+        if self.sides == "both":
+            up |= p[:, 2] <= -zt + tol
+        inx = (p[:, 0] >= x1 - tol) & (p[:, 0] <= x2 + tol)
+        pin[:, 0] = (np.abs(p[:, 0]) <= tol) | (np.abs(p[:, 0] - L) <= tol) | (
+            ((np.abs(p[:, 0] - x1) <= tol) | (np.abs(p[:, 0] - x2) <= tol)) & up)
+        pin[:, 1] = np.abs(np.abs(p[:, 1]) - 0.5 * W) <= tol
+        tipz = np.abs(p[:, 2] - zt) <= tol
+        if self.sides == "both":
+            tipz |= np.abs(p[:, 2] + zt) <= tol
+        pin[:, 2] = (np.abs(np.abs(p[:, 2]) - 0.5 * H) <= tol) | (tipz & inx)
+        return pin
+
+
+def _axis(breaks, h: float) -> np.ndarray:
+    """Grid coordinates through every break point, each interval cut into round(len / h) cells."""
+    out = [breaks[0]]
+    for a, b in zip(breaks[:-1], breaks[1:]):
+        n = max(1, int(round((b - a) / h)))
+        out.extend((a + (b - a) * np.arange(1, n + 1) / n).tolist())
+    return np.array(out)
+
+
+def notched_box_nodes(domain: NotchedBox, h: float, *, seed: int = 0, jitter: float = 1e-6,
+                      boundary_h: float | None = None) -> NodeSet:
+    """Grid nodes of a :class:`NotchedBox` at spacing about ``h`` (m), the notch faces grid planes.
+
+    The grid planes pass through the notch faces (x = x_c -+ w/2, z = +-z_tip), so every
+    face of the domain carries nodes at spacing ~h (``boundary_h``, default h, refines the
+    grid in the notch's x range and above/below the tip: a finer boundary spacing is what
+    makes the Delaunay tetrahedralisation conform at the notch). Nodes strictly inside a
+    slot are removed. Jitter (seeded) moves each node by at most ``jitter * h`` per
+    coordinate, except along the normals of the domain faces it lies on (all faces stay
+    exactly planar; :meth:`NotchedBox.pinned`). ``lateral`` flags every boundary node
+    that is not on an end face (including the notch faces).
+    """
+    if not h > 0:
+        raise SolverError(f"node spacing h must be > 0, got {h!r}")
+    d = domain
+    hb = h if boundary_h is None else float(boundary_h)
+    if not 0 < hb <= h:
+        raise SolverError(f"boundary_h must be in (0, h = {h:g}] m, got {boundary_h!r}")
+    x1, x2 = d.x_range
+    zt = d.z_tip
+    xa = np.concatenate([_axis([0.0, x1], h)[:-1], _axis([x1, x2], hb)[:-1], _axis([x2, d.length], h)])
+    ya = _axis([-0.5 * d.width, 0.5 * d.width], h)
+    if d.sides == "both":
+        za = np.concatenate([_axis([-0.5 * d.height, -zt], hb)[:-1], _axis([-zt, zt], h)[:-1],
+                             _axis([zt, 0.5 * d.height], hb)])
+    else:
+        za = np.concatenate([_axis([-0.5 * d.height, zt], h)[:-1], _axis([zt, 0.5 * d.height], hb)])
+    g = np.array(np.meshgrid(xa, ya, za, indexing="ij")).reshape(3, -1).T.copy()
+    tol = 1e-9 * h
+    g = g[d.contains(g, tol) & ~d._in_notch(g, tol)]
+    pin = d.pinned(g, tol)
+    on_any = pin.any(axis=1)
+    left = np.abs(g[:, 0]) <= tol
+    right = np.abs(g[:, 0] - d.length) <= tol
+    if jitter > 0:
+        rng = np.random.default_rng(seed)
+        dx = rng.uniform(-1.0, 1.0, size=g.shape) * (jitter * hb)
+        dx[pin] = 0.0
+        g = g + dx
+    log.debug("notched box nodes: %d (grid %d x %d x %d less the slot)", len(g), len(xa), len(ya), len(za))
+    return NodeSet(x=g, lateral=on_any & ~left & ~right, left=left, right=right, h=float(h),
+                   spacing_x=float(d.length / max(1, round(d.length / h))))

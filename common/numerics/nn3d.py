@@ -11,16 +11,26 @@ node set) shares with node J. The natural neighbours of p are the vertices of
 the Bowyer-Watson cavity (the tetrahedra whose circumsphere contains p), grown
 by a local breadth-first search from the tetrahedron containing p that never
 crosses a *blocked* face; the vertices of the facet of J are the circumcentres
-of p with each cavity-boundary triangle containing J (sorted by angle in the
-p-J bisector plane). Partition of unity, linear reproduction and phi >= 0
-follow from the closed cell (sum_J s_J (x_J - p) / h_J = 0).
+of p with each cavity-boundary triangle containing J, in the order of J's fan
+of boundary triangles (so the facet's signed area is exact even for a
+non-convex cell). Partition of unity and linear reproduction follow from the
+closed cell (sum_J s_J (x_J - p) / h_J = 0); on convex domains the cell is
+convex and phi >= 0.
 
 Blocked faces are the hook for the constrained method: on a convex domain
 they are the faces of the convex hull (the plain Delaunay tetrahedralisation
-is then the constrained one); a constrained tetrahedralisation of a
-non-convex domain (crack, notch) adds its boundary facets with
-``Triangulation(..., constraint_faces=...)`` so that only nodes visible from
-p become its neighbours (visibility criterion, Yvonnet et al. 2004).
+is then the constrained one). A non-convex domain (notch, thin slot) is
+:func:`carve`-d out of the Delaunay tetrahedralisation of its nodes: the
+tetrahedra outside are dropped after checking that the rest conforms to the
+domain (volume, surface, every boundary face on the surface), and the faces
+between kept and dropped tetrahedra become boundary faces, so that only nodes
+visible from p become its neighbours (visibility criterion, Yvonnet et al.
+2004). Interior faces can also be blocked with
+``Triangulation(..., constraint_faces=...)``. Next to a re-entrant edge the
+cavity is cut by the notch faces and p's cell can fold (a facet of negative
+area): there (measured: 0.1-0.3 % of uniform points, all within 0.2 h of the
+edge) the point gets the barycentric coordinates of its tetrahedron instead
+(``KIND_CORNER``; linear, >= 0, but only C0 across that small region's border).
 
 Boundary. As p tends to a plane boundary face the interior functions tend to
 the 2D Sibson coordinates of the nodes lying in that plane (the facets of those
@@ -75,7 +85,10 @@ _JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 
 #: kinds of evaluation point (``ShapeFunctions.kind``)
 KIND_INTERIOR, KIND_NODE, KIND_FACE, KIND_EDGE = 0, 1, 2, 3
-_ERR_CAPACITY, _ERR_OUTSIDE, _ERR_DEGENERATE = -1, -2, -3
+KIND_CORNER = 4  # next to a re-entrant edge of a carved domain: barycentric in the tetrahedron (see module doc)
+_ERR_CAPACITY, _ERR_OUTSIDE, _ERR_DEGENERATE, _ERR_FOLDED = -1, -2, -3, -4
+# a facet weight below -_FOLD_TOL * (sum of weights) means a folded cell (re-entrant edge)
+_FOLD_TOL = 1e-9
 
 # work-array capacities of the per-point kernel: a cavity on a jittered grid has
 # ~15-40 tetrahedra and ~15-30 natural neighbours; exceeding them means a badly
@@ -122,6 +135,8 @@ def jitter_nodes(x: np.ndarray, h: float, rng: np.random.Generator, scale: float
 
 # ---------------------------------------------------------------------- triangulation
 _FACE_LOCAL = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])  # face k = vertices other than k
+# face k of a positively oriented tetrahedron, counter-clockwise seen from outside
+_FACE_OUT = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
 class Triangulation:
@@ -358,6 +373,82 @@ class Triangulation:
                 self.circumcentres, self.circumradii2, self.vf_ptr, self.vf_idx, self.hull_faces,
                 self.hull_normals, self.hull_q, self.hull_cc2, self.hull_r2, self.hull_neighbours,
                 self.hull_border, self.hull_patch, self.patch_frames)
+
+
+@dataclass(frozen=True)
+class Carving:
+    """What :func:`carve` did: counts and the conformity measures it checked (lengths in m)."""
+
+    n_delaunay: int          # tetrahedra of the full Delaunay tetrahedralisation
+    n_kept: int              # kept (inside the domain)
+    volume_error: float      # |sum of kept volumes - domain volume| / domain volume
+    area_error: float        # |area of the kept boundary - domain area| / domain area
+    n_cut_faces: int         # faces between kept and dropped tetrahedra (now boundary faces)
+
+
+def carve(x: np.ndarray, domain, *, tol: float = 1e-9, **kwargs) -> tuple["Triangulation", Carving]:
+    """Tetrahedralisation of a non-convex domain from the Delaunay one of its nodes ``x`` (n, 3), m.
+
+    The Delaunay tetrahedralisation fills the convex hull; the tetrahedra whose centroid lies
+    outside ``domain`` are dropped. That is the boundary-respecting (conforming) one only if
+    the boundary nodes are dense enough for Delaunay to contain the boundary facets, which
+    is checked, not assumed: every kept tetrahedron's centroid and edge midpoints inside,
+    every face between a kept and a dropped tetrahedron (and every hull face) on the domain
+    surface (centroid and edge midpoints), the kept volume equal to ``domain.volume`` and
+    the kept boundary area to ``domain.area`` (relative ``tol``). The faces between kept
+    and dropped tetrahedra become boundary faces of the :class:`Triangulation`, so the
+    natural-neighbour cavity cannot cross them (visibility criterion: a node behind a notch
+    is never a neighbour) and they get boundary coordinates like the hull.
+
+    ``domain`` provides ``contains(p, tol)``, ``on_boundary(p, tol)`` ((m,) bool, tolerances
+    in m), ``volume`` (m^3) and ``area`` (m^2) (e.g. :class:`cnem_solver.nodes.NotchedBox`).
+    ``kwargs`` go to :class:`Triangulation`. Raises :class:`~common.errors.SolverError`
+    naming the failed check and suggesting a finer boundary spacing.
+    """
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    try:
+        dl = Delaunay(x)
+    except QhullError as e:
+        raise SolverError(f"Delaunay tetrahedralisation failed: {str(e).splitlines()[0]}") from e
+    if len(dl.coplanar):
+        raise SolverError(f"{len(dl.coplanar)} nodes are not vertices of the Delaunay tetrahedralisation "
+                          f"(duplicate or coincident nodes)")
+    T = dl.simplices
+    P = x[T]
+    scale = float(np.ptp(x, axis=0).max())
+    ltol = tol * scale
+    keep = domain.contains(P.mean(axis=1), -ltol)
+    if not keep.any():
+        raise SolverError("no Delaunay tetrahedron lies inside the domain")
+    hint = "; make the boundary node spacing finer (the Delaunay tetrahedralisation does not conform)"
+    kept = T[keep]
+    Pk = P[keep]
+    mids = np.concatenate([0.5 * (Pk[:, i] + Pk[:, j]) for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))])
+    if not domain.contains(mids, ltol).all():
+        raise SolverError("a kept tetrahedron reaches outside the domain" + hint)
+    used = np.zeros(len(x), bool)
+    used[kept.ravel()] = True
+    if not used.all():
+        raise SolverError(f"{int((~used).sum())} nodes belong to no kept tetrahedron (nodes outside the domain?)")
+    tri = Triangulation(x, simplices=kept, **kwargs)
+    F = x[tri.hull_faces]
+    pts = np.concatenate([F.mean(axis=1), 0.5 * (F[:, 0] + F[:, 1]), 0.5 * (F[:, 1] + F[:, 2]),
+                          0.5 * (F[:, 2] + F[:, 0])])
+    if not domain.on_boundary(pts, ltol).all():
+        raise SolverError("a boundary face of the kept tetrahedra crosses the domain's interior" + hint)
+    vol_err = abs(tri.volume - domain.volume) / domain.volume
+    area = 0.5 * np.linalg.norm(np.cross(F[:, 1] - F[:, 0], F[:, 2] - F[:, 0]), axis=1).sum()
+    area_err = abs(area - domain.area) / domain.area
+    if vol_err > tol or area_err > tol:
+        raise SolverError(f"the kept tetrahedra have volume {tri.volume:.9g} m^3 and boundary area {area:.9g} m^2 "
+                          f"for a domain of {domain.volume:.9g} m^3 and {domain.area:.9g} m^2" + hint)
+    # faces between kept and dropped tetrahedra: hull faces of tri that are not hull faces of dl
+    n_cut = int(len(tri.hull_faces) - (dl.neighbors[keep] < 0).sum())
+    info = Carving(n_delaunay=len(T), n_kept=len(kept), volume_error=float(vol_err), area_error=float(area_err),
+                   n_cut_faces=n_cut)
+    log.debug("carve: kept %d of %d Delaunay tets, %d cut faces, volume error %.2g, area error %.2g",
+              info.n_kept, info.n_delaunay, n_cut, vol_err, area_err)
+    return tri, info
 
 
 def _circumspheres(x: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -682,11 +773,8 @@ def _laplace_interior(p, t0, X, tets, nbr, blocked, cc, r2, want_grad, out_idx, 
                 continue
             if nbt == _CAP_BT:
                 return _ERR_CAPACITY
-            m = 0
-            for l in range(4):
-                if l != k:
-                    bt[nbt, m] = tets[t, l]
-                    m += 1
+            for m in range(3):                           # oriented out of the cavity
+                bt[nbt, m] = tets[t, _FACE_OUT[k, m]]
             nbt += 1
     # circumcentres of (p, triangle), relative to p, and g = M^-1 (1, 1, 1) for the gradient
     V = np.empty((nbt, 3))
@@ -727,9 +815,15 @@ def _laplace_interior(p, t0, X, tets, nbr, blocked, cc, r2, want_grad, out_idx, 
                     return _ERR_CAPACITY
                 out_idx[nn] = v
                 nn += 1
-    # facet areas s_J (sorted by angle in the bisector plane) and their gradients
+    # facet areas s_J and their gradients. The facet of J is dual to the fan of cavity-boundary
+    # triangles around J: consecutive triangles (J, a, b), (J, b, c) (outward orientation) give
+    # consecutive facet vertices, so its signed area along n_J is exact even where the cavity
+    # is not star-shaped from p (next to a re-entrant edge of a carved domain): the facets
+    # then still close the cell, sum_J s_J n_J = 0, which is the linear reproduction.
     fan = np.empty(_CAP_FAN, np.int64)
-    ang = np.empty(_CAP_FAN)
+    fa = np.empty(_CAP_FAN, np.int64)
+    fb = np.empty(_CAP_FAN, np.int64)
+    nxt = np.empty(_CAP_FAN, np.int64)
     W = 0.0
     gW0 = 0.0
     gW1 = 0.0
@@ -739,21 +833,24 @@ def _laplace_interior(p, t0, X, tets, nbr, blocked, cc, r2, want_grad, out_idx, 
         hx, hy, hz = X[J, 0] - px, X[J, 1] - py, X[J, 2] - pz
         hJ = math.sqrt(hx * hx + hy * hy + hz * hz)
         nx, ny, nz = hx / hJ, hy / hJ, hz / hJ
-        # in-plane basis e1, e2 with e1 x e2 = n
-        if abs(nx) < 0.9:
-            e1x, e1y, e1z = 0.0, nz, -ny                   # n x (1, 0, 0) up to sign
-        else:
-            e1x, e1y, e1z = -nz, 0.0, nx                   # n x (0, 1, 0) up to sign
-        el = math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
-        e1x, e1y, e1z = e1x / el, e1y / el, e1z / el
-        e2x, e2y, e2z = ny * e1z - nz * e1y, nz * e1x - nx * e1z, nx * e1y - ny * e1x
         m = 0
         for i in range(nbt):
-            if bt[i, 0] == J or bt[i, 1] == J or bt[i, 2] == J:
-                if m == _CAP_FAN:
-                    return _ERR_CAPACITY
-                fan[m] = i
-                m += 1
+            for r in range(3):
+                if bt[i, r] == J:
+                    if m == _CAP_FAN:
+                        return _ERR_CAPACITY
+                    fan[m] = i
+                    fa[m] = bt[i, (r + 1) % 3]
+                    fb[m] = bt[i, (r + 2) % 3]
+                    m += 1
+        for q in range(m):
+            cnt = 0
+            for q2 in range(m):
+                if fa[q2] == fb[q]:
+                    nxt[q] = q2
+                    cnt += 1
+            if cnt != 1:
+                return _ERR_DEGENERATE
         mx = 0.0
         my = 0.0
         mz = 0.0
@@ -764,17 +861,13 @@ def _laplace_interior(p, t0, X, tets, nbr, blocked, cc, r2, want_grad, out_idx, 
         mx /= m
         my /= m
         mz /= m
-        for q in range(m):
-            dx, dy, dz = V[fan[q], 0] - mx, V[fan[q], 1] - my, V[fan[q], 2] - mz
-            ang[q] = math.atan2(dx * e2x + dy * e2y + dz * e2z, dx * e1x + dy * e1y + dz * e1z)
-        order = np.argsort(ang[:m])
         s = 0.0
         d0 = 0.0
         d1 = 0.0
         d2 = 0.0
         for q in range(m):
-            i1 = fan[order[q]]
-            i2 = fan[order[(q + 1) % m]]
+            i1 = fan[q]
+            i2 = fan[nxt[q]]
             ux, uy, uz = V[i1, 0] - mx, V[i1, 1] - my, V[i1, 2] - mz
             wx, wy, wz = V[i2, 0] - mx, V[i2, 1] - my, V[i2, 2] - mz
             s += nx * (uy * wz - uz * wy) + ny * (uz * wx - ux * wz) + nz * (ux * wy - uy * wx)
@@ -802,7 +895,10 @@ def _laplace_interior(p, t0, X, tets, nbr, blocked, cc, r2, want_grad, out_idx, 
             gW1 += out_grad[j, 1]
             gW2 += out_grad[j, 2]
     if not W > 0.0:
-        return _ERR_DEGENERATE
+        return _ERR_FOLDED
+    for j in range(nn):
+        if out_val[j] < -_FOLD_TOL * W:
+            return _ERR_FOLDED
     for j in range(nn):
         out_val[j] /= W
         if want_grad:
@@ -853,9 +949,36 @@ def _eval_point(p, t_start, X, tets, nbr, blocked, fn, fo, cc, r2, vf_ptr, vf_id
         return _sibson_face(p, best, X, hf_nodes, hf_q, hf_cc2, hf_r2, hf_nbr, hf_border, hf_patch,
                             frames, h, tol_node, tol_bnd, linear, out_idx, out_val)
     if dout > 0.0:
-        return _ERR_OUTSIDE, KIND_INTERIOR
-    return _laplace_interior(p, t, X, tets, nbr, blocked, cc, r2, want_grad,
-                             out_idx, out_val, out_grad), KIND_INTERIOR
+        # the walk left the mesh through a boundary face far from p: on a non-convex (carved)
+        # domain p may still be inside, behind a notch; search all tetrahedra (rare: paid only here)
+        t, dout = _locate_brute(p, fn, fo)
+        if dout > _LOCATE_TOL * h:
+            return _ERR_OUTSIDE, KIND_INTERIOR
+        for l in range(4):
+            v = tets[t, l]
+            dx, dy, dz = p[0] - X[v, 0], p[1] - X[v, 1], p[2] - X[v, 2]
+            if dx * dx + dy * dy + dz * dz <= (tol_node * h) ** 2:
+                out_idx[0] = v
+                out_val[0] = 1.0
+                return 1, KIND_NODE
+    c = _laplace_interior(p, t, X, tets, nbr, blocked, cc, r2, want_grad, out_idx, out_val, out_grad)
+    if c != _ERR_FOLDED:
+        return c, KIND_INTERIOR
+    # folded cell: the linear (barycentric) functions of the tetrahedron, lambda_k = d_k(p) / d_k(x_k)
+    for k in range(4):
+        v = tets[t, k]
+        dp = fo[t, k] - (fn[t, k, 0] * p[0] + fn[t, k, 1] * p[1] + fn[t, k, 2] * p[2])
+        dv = fo[t, k] - (fn[t, k, 0] * X[v, 0] + fn[t, k, 1] * X[v, 1] + fn[t, k, 2] * X[v, 2])
+        out_idx[k] = v
+        out_val[k] = max(dp / dv, 0.0)
+        if want_grad:
+            out_grad[k, 0] = -fn[t, k, 0] / dv
+            out_grad[k, 1] = -fn[t, k, 1] / dv
+            out_grad[k, 2] = -fn[t, k, 2] / dv
+    tot = out_val[0] + out_val[1] + out_val[2] + out_val[3]
+    for k in range(4):
+        out_val[k] /= tot
+    return 4, KIND_CORNER
 
 
 @numba.njit(**_JIT)
@@ -1040,27 +1163,35 @@ def laplace_reference(tri: Triangulation, p: np.ndarray, *, boundary: str = "sib
             if np.sum((p - tri.circumcentres[u]) ** 2) < tri.circumradii2[u]:
                 cav.add(u)
                 queue.append(u)
-    tris = [tuple(int(v) for v in tri.tets[t, _FACE_LOCAL[k]])
+    # cavity-boundary triangles, counter-clockwise seen from outside the cavity
+    tris = [tuple(int(tri.tets[t, v]) for v in _FACE_OUT[k])
             for t in cav for k in range(4)
             if tri.blocked[t, k] or int(tri.neighbours[t, k]) not in cav]
     centres = {}
     for tr in tris:
         A = x[list(tr)] - p
-        centres[tr] = p + np.linalg.solve(A, 0.5 * (A**2).sum(axis=1))
+        centres[tr] = np.linalg.solve(A, 0.5 * (A**2).sum(axis=1))      # relative to p
     nodes = sorted({v for tr in tris for v in tr})
     w = []
     for J in nodes:
-        n = (x[J] - p) / np.linalg.norm(x[J] - p)
-        e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(n, e1)
-        V = np.array([centres[tr] for tr in tris if J in tr])
-        V2 = np.stack([(V - V.mean(0)) @ e1, (V - V.mean(0)) @ e2], axis=1)
-        V2 = V2[np.argsort(np.arctan2(V2[:, 1], V2[:, 0]))]
-        s = 0.5 * abs(np.sum(V2[:, 0] * np.roll(V2[:, 1], -1) - V2[:, 1] * np.roll(V2[:, 0], -1)))
-        w.append(s / np.linalg.norm(x[J] - p))
+        hJ = np.linalg.norm(x[J] - p)
+        # facet of J: the circumcentres of its fan, triangle (J, a, b) followed by (J, b, c)
+        fan = {}
+        for tr in tris:
+            if J in tr:
+                r = tr.index(J)
+                fan[tr[(r + 1) % 3]] = (tr[(r + 2) % 3], centres[tr])
+        vec = sum(np.cross(c, fan[b][1]) for b, c in fan.values())
+        w.append(0.5 * vec @ (x[J] - p) / hJ**2)
     w = np.array(w)
-    return np.array(nodes), w / w.sum(), KIND_INTERIOR
+    if w.sum() > 0 and w.min() >= -_FOLD_TOL * w.sum():
+        return np.array(nodes), w / w.sum(), KIND_INTERIOR
+    # folded cell (next to a re-entrant edge): barycentric coordinates in the tetrahedron
+    v = tri.tets[t0]
+    lam = np.linalg.solve(np.vstack([x[v].T, np.ones(4)]), np.append(p, 1.0))
+    lam = np.clip(lam, 0.0, None)
+    order = np.argsort(v)
+    return v[order], (lam / lam.sum())[order], KIND_CORNER
 
 
 def _clip(poly: list, a: np.ndarray, b: float) -> list:
