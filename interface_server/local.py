@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.errors import SceneError
 from common.io.scene import Scene
 from common.numerics.timestep import choose_dt, n_steps_for
 from interface_server.coupling import Coupler, SideData
@@ -76,3 +77,19 @@ def run_local(scene: Scene, engines: dict, n_steps: int | None = None, record_ev
 def steps_for_distance(scene: Scene, distance: float, dt: float) -> int:
     """Steps for a wave at the bar speed to travel ``distance`` (m)."""
     return int(math.ceil(distance / scene.material.bar_speed / dt))
+
+
+def build_engines(scene: Scene, progress: bool = False) -> dict:
+    """The scene's engines as the processes build them: {"dem": ..., "cnem": ...} for a coupled scene,
+    one of them for a reference run (the CNEM with the scene's stabilisation and mass)."""
+    from cnem_solver.beam3d import build_beam as build_cnem3d
+    from dem_solver.beam3d import build_beam as build_dem3d
+
+    if scene.dim != 3:
+        raise SceneError("dim", scene.dim, "3 for the in-process 3D engines")
+    engines = {}
+    if scene.model in ("dem", "coupled"):
+        engines["dem"] = build_dem3d(scene, progress=progress)
+    if scene.model in ("cnem", "coupled"):
+        engines["cnem"] = build_cnem3d(scene, stabilisation=scene.cnem.stabilisation, mass=scene.cnem.mass)
+    return engines

@@ -114,7 +114,10 @@ class Coupling:
     ``weight``: continuum weight alpha over the bridging zone (constant, linear
     or C1 cubic), clipped to [eps, 1 - eps]; ``alpha``: its value for
     ``constant``; ``l``: junction length (0 = L2 coupling, None in the file as
-    ``"auto"`` = h_B); ``h_B``: mediator spacing; ``L_B``: bridging width;
+    ``"auto"`` = h_B); ``h_B``: mediator spacing; ``L_B``: bridging width
+    (``"auto"`` for either: the rules of paper section 4.3 in
+    :mod:`common.numerics.coupling_rules`, resolved when the scene is built; ``auto``
+    names the ones the rules chose);
     ``force_weighting``: ``bond`` (each bond at its midpoint, energy
     conserving) or ``particle`` (each particle's force by its own weight, as
     paper eq. 69 is written).
@@ -127,6 +130,7 @@ class Coupling:
     h_B: float = 2e-4  # m
     L_B: float = 2e-3  # m
     force_weighting: str = "bond"
+    auto: tuple[str, ...] = ()  # which of h_B, L_B, l were "auto"
 
     @property
     def junction_length(self) -> float:
@@ -265,8 +269,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
              "mass": ("choice:inertia,lumped", "")},
     "regions": {"dem_start": ("length", ">=0")},
     "coupling": {"weight": ("choice:" + ",".join(WEIGHTS), ""), "alpha": ("dimensionless", "(0,1)"),
-                 "eps": ("dimensionless", "(0,0.5)"), "l": ("length|auto", ">=0"), "h_B": ("length", ">0"),
-                 "L_B": ("length", ">0"), "force_weighting": ("choice:" + ",".join(FORCE_WEIGHTINGS), "")},
+                 "eps": ("dimensionless", "(0,0.5)"), "l": ("length|auto", ">=0"), "h_B": ("length|auto", ">0"),
+                 "L_B": ("length|auto", ">0"), "force_weighting": ("choice:" + ",".join(FORCE_WEIGHTINGS), "")},
     "load": {"kind": ("choice:" + ",".join(LOAD_KINDS), ""), "magnitude": ("any", ""),
              "rise_time": ("time", ">=0"), "center": ("length|auto", ""), "width": ("length|auto", ">0"),
              "wavelength": ("length|auto", ">0"), "kh": ("dimensionless|auto", ">=0"), "direction": ("int", "-1 or 1")},
@@ -399,6 +403,8 @@ def build_scene(raw: dict, text: str = "") -> Scene:
         cps.append(CheckPoint(str(cp["name"]), cp["model"], x))
     conv["outputs"]["checkpoints"] = tuple(cps)
 
+    _resolve_auto_coupling(conv)
+
     scene = Scene(
         name=str(name), description=str(raw.get("description", "")), model=model, dim=dim,
         geometry=Geometry(**{**_defaults(Geometry), **conv["geometry"]}),
@@ -416,6 +422,25 @@ def build_scene(raw: dict, text: str = "") -> Scene:
     )
     _check_consistency(scene)
     return scene
+
+
+def _resolve_auto_coupling(conv: dict) -> None:
+    """Replace ``"auto"`` (None) h_B and L_B by the paper section 4.3 rules (SI), from h_C and the
+    mean particle radius; ``coupling.auto`` records which were chosen (l stays None = h_B)."""
+    from common.numerics.coupling_rules import resolve
+
+    cp = conv["coupling"]
+    auto = tuple(k for k in ("h_B", "L_B", "l") if k in cp and cp[k] is None)
+    if not {"h_B", "L_B"} & set(auto):
+        if auto:
+            cp["auto"] = auto
+        return
+    ch = resolve(cp.get("h_B", Coupling.h_B), cp.get("L_B", Coupling.L_B), None,
+                 h_C=conv["cnem"].get("h", CNEM.h), h_D=conv["dem"].get("mean_radius", DEM.mean_radius))
+    for k in ("h_B", "L_B"):
+        if k in auto:
+            cp[k] = ch[k].value
+    cp["auto"] = auto
 
 
 def _check_consistency(s: Scene) -> None:
@@ -439,19 +464,22 @@ def _check_consistency(s: Scene) -> None:
         raise SceneError("cnem.h", s.cnem.h, f"at most length/4 = {L / 4:g} m")
     if s.model == "coupled":
         b0, b1 = s.bridge
+        lb, hb = (s.coupling.L_B, s.coupling.h_B)
+        lb, hb = (f"auto = {v:g} m (paper 4.3 rule; set it by hand)" if k in s.coupling.auto else v
+                  for k, v in (("L_B", lb), ("h_B", hb)))
         if not 0 < b0 < L:
             raise SceneError("regions.dem_start", b0, f"inside (0, length = {L:g} m)")
         if b1 >= L:
-            raise SceneError("coupling.L_B", s.coupling.L_B, f"dem_start + L_B below length = {L:g} m")
+            raise SceneError("coupling.L_B", lb, f"dem_start + L_B below length = {L:g} m")
         if s.coupling.L_B < 2 * max(r, s.cnem.h):
-            raise SceneError("coupling.L_B", s.coupling.L_B,
+            raise SceneError("coupling.L_B", lb,
                              f">= 2 max(particle spacing, h_C) = {2 * max(r, s.cnem.h):g} m so both models have dofs in it")
         if s.coupling.h_B > s.coupling.L_B / 2:
-            raise SceneError("coupling.h_B", s.coupling.h_B, f"<= L_B/2 = {s.coupling.L_B / 2:g} m (two mediator cells at least)")
+            raise SceneError("coupling.h_B", hb, f"<= L_B/2 = {s.coupling.L_B / 2:g} m (two mediator cells at least)")
         if b0 - 0 < 2 * s.cnem.h:
             raise SceneError("regions.dem_start", b0, f">= 2 h_C = {2 * s.cnem.h:g} m (a pure CNEM part)")
         if L - b1 < 2 * r:
-            raise SceneError("coupling.L_B", s.coupling.L_B, "leaves no pure DEM part; make it smaller")
+            raise SceneError("coupling.L_B", lb, "leaves no pure DEM part; make it smaller")
     if s.load.kind == "packet":
         if s.load.wavelength is not None and s.load.kh is not None:
             raise SceneError("load.kh", s.load.kh, "give either load.wavelength or load.kh, not both")

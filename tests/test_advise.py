@@ -1,0 +1,126 @@
+"""The coupling-parameter advisor: the paper section 4.3 rules, "auto" in scenes, ``bdcouple advise``.
+
+Rule values are checked against the paper's own numbers (section 4.2.5: the optimal h_B of Figs.
+38-40; Fig. 41: L_B = 10 mm on the validation beam); the advisor on a small validation beam
+(R = 2 mm, h_C = 5 mm: ~110 particles, ~380 nodes, builds in ~1 s).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.cli.advise import adjusted_h_B, advise, deviation, explain_rules
+from common.errors import SceneError
+from common.io.scene import load_scene
+from common.numerics.coupling_rules import bridging_width, mediator_spacing, resolve
+
+SMALL = ["dem.mean_radius=2mm", "cnem.h=5mm"]
+
+
+def test_rules_reproduce_the_paper_choices():
+    # validation beam (h_C = 4 mm, R = 1 mm): the paper's L_B = 10 mm (Fig. 41)
+    assert bridging_width(4e-3, 1e-3).value == pytest.approx(10e-3, rel=1e-12)
+    # paper 4.2.5 optimal h_B / h_D, with the paper beam's h_C = 0.47 mm: 3 (h_C = 10 h_D, L_B = 2 mm),
+    # 2 (h_C = 5 h_D, L_B = 2 mm), 9 (h_C = 10 h_D, L_B = 6 mm); the rule within 15 % of each (the paper
+    # tried whole multiples of h_D only: its optimum is known to +-0.5 h_D)
+    h_C = 0.47e-3
+    for ratio, L_B, paper in ((10, 2e-3, 3), (5, 2e-3, 2), (10, 6e-3, 9)):
+        h_D = h_C / ratio
+        got = mediator_spacing(h_C, h_D, L_B).value / h_D
+        assert abs(got / paper - 1) < 0.15, (ratio, L_B, got, paper)
+
+
+def test_rules_bounds_and_order():
+    # h_D <= h_B <= min(h_C, L_B / 2) whatever the inputs
+    for h_C, h_D, L_B in ((4e-3, 1e-3, 10e-3), (1e-3, 1e-3, 3e-3), (5e-3, 0.1e-3, 50e-3), (2e-3, 0.5e-3, 1.5e-3)):
+        h = mediator_spacing(h_C, h_D, L_B).value
+        assert min(h_D, h_C, L_B / 2) - 1e-15 <= h <= min(h_C, L_B / 2) + 1e-15
+    # a wide zone widens h_B in proportion (paper Fig. 40), up to h_C
+    assert mediator_spacing(0.47e-3, 0.047e-3, 6e-3).value == pytest.approx(
+        3 * mediator_spacing(0.47e-3, 0.047e-3, 2e-3).value, rel=0.1)
+    # L_B first, then h_B from it, then l = h_B; a given h_B asks two mediator cells of L_B
+    ch = resolve(None, None, None, h_C=4e-3, h_D=1e-3)
+    assert ch["l"].value == ch["h_B"].value and ch["h_B"].value <= ch["L_B"].value / 2
+    assert resolve(8e-3, None, None, h_C=4e-3, h_D=1e-3)["L_B"].value == pytest.approx(16e-3)
+    kept = resolve(3e-3, 12e-3, 1e-3, h_C=4e-3, h_D=1e-3)
+    assert [kept[k].value for k in ("h_B", "L_B", "l")] == [3e-3, 12e-3, 1e-3]
+    assert not any(c.auto for c in kept.values())
+    with pytest.raises(ValueError):
+        bridging_width(0.0, 1e-3)
+
+
+def test_scene_auto_values():
+    s = load_scene("validation-tension", ["model=coupled", "coupling.h_B=auto", "coupling.L_B=auto"])
+    assert s.coupling.auto == ("h_B", "L_B", "l")
+    assert s.coupling.L_B == pytest.approx(10e-3) and s.coupling.h_B == pytest.approx(2e-3)
+    assert s.coupling.junction_length == s.coupling.h_B
+    assert s.bridge == pytest.approx((80e-3, 90e-3))
+    given = load_scene("validation-tension", ["model=coupled"])
+    assert given.coupling.auto == ("l",) and given.coupling.h_B == 5e-3
+    # the resolved text keeps "auto": every process resolves it the same way
+    assert 'h_B = "auto"' in s.text
+
+
+def test_scene_auto_bad_requests():
+    # the rule's zone does not fit: the error names the field, says it was auto and what to do
+    with pytest.raises(SceneError, match=r"coupling\.L_B.*auto = 0\.01 m.*set it by hand"):
+        load_scene("validation-tension", ["model=coupled", "coupling.L_B=auto", "regions.dem_start=95mm"])
+    with pytest.raises(SceneError, match=r"coupling\.h_B.*\"auto\""):
+        load_scene("validation-tension", ["model=coupled", "coupling.h_B=fine"])
+    with pytest.raises(SceneError, match=r"coupling\.h_B.*>0"):
+        load_scene("validation-tension", ["model=coupled", "coupling.h_B=-1mm"])
+
+
+def test_advise_small_beam_counts_and_cond():
+    adv = advise("validation-tension", SMALL + ["coupling.h_B=auto"])
+    h_D, h_C = 2e-3, 5e-3
+    assert adv.values["h_B"] == pytest.approx(math.sqrt(h_D * h_C))       # L_B = 10 mm < 4.26 h_C: no widening
+    assert adv.values["l"] == adv.values["h_B"]
+    c = adv.counts
+    assert c["mediator"] > 8 and c["particles_in_zone"] > 20 and c["cnem_in_zone"] > 20
+    assert c["particles_bridge"] >= c["particles_in_zone"] and 0 <= c["uncovered"] < 1
+    assert adv.cond_A > 1 and np.isfinite(adv.cond_A) and adv.l_opt > 0
+    text = adv.text()
+    for word in ("L_B = 10 mm", "h_B = 3.162 mm", "Cond(A)", "l_opt", "mediator nodes", "particles"):
+        assert word in text, word
+
+
+def test_advise_warns_and_refuses():
+    scene = load_scene("validation-tension", ["model=coupled"] + SMALL + ["coupling.h_B=1mm", "coupling.weight=linear",
+                                                                          "coupling.eps=0.01"])
+    values, lines, warns = explain_rules(scene)
+    warns = "\n".join(warns)
+    assert "outside h_D" in warns and "weight = linear" in warns and "eps = 0.01" in warns
+    assert "narrower than the rule's 20 mm" in warns    # 5 particle diameters of R = 2 mm
+    assert values["h_B"] == 1e-3 and any("given (the rule would choose" in line for line in lines)
+    with pytest.raises(SceneError, match="coupled"):
+        advise("validation-tension", SMALL + ["model=dem"])
+    with pytest.raises(SceneError, match="dim"):
+        advise("chain1d-step")
+
+
+def test_deviation_sign_and_adjustment():
+    t = np.linspace(0.0, 1e-4, 500)
+    ref = 1.0 - np.cos(2e4 * math.pi * t)
+    assert deviation(t, ref, t, ref)["sign"] == 0
+    inward = deviation(t, 1.0 - 0.9 * np.cos(2e4 * math.pi * t), t, ref)
+    outward = deviation(t, 1.0 - 1.1 * np.cos(2e4 * math.pi * t), t, ref)
+    assert inward["sign"] == -1 and outward["sign"] == 1
+    assert inward["swing"] == pytest.approx(0.9, rel=1e-3) and inward["rel_l2"] > 0
+    s = load_scene("validation-tension", ["model=coupled", "coupling.h_B=2mm"])   # h_D = 1, h_C = 4 mm
+    assert adjusted_h_B(s, -1) == pytest.approx(math.sqrt(2e-3 * 4e-3), rel=1e-3)   # grows toward h_C
+    assert adjusted_h_B(s, 1) == pytest.approx(math.sqrt(2e-3 * 1e-3), rel=1e-3)    # shrinks toward h_D
+    assert adjusted_h_B(s, 0) == 2e-3
+
+
+def test_advise_check_runs_and_recommends():
+    """--check on the small beam: one reference and one or two coupled runs of one period (~5 s)."""
+    adv = advise("validation-tension", SMALL, check=True, l_curve=False)
+    ck = adv.check
+    assert ck["first"]["rel_l2"] < 0.2 and np.isfinite(ck["first"]["swing"])
+    assert ck["recommended_h_B"] in (ck["h_B"], ck.get("adjusted_h_B"))
+    if ck["first"]["sign"] != 0:
+        assert "second" in ck and (ck["adjusted_h_B"] > ck["h_B"]) == (ck["first"]["sign"] < 0)
+    assert "check:" in adv.text()
