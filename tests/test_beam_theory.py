@@ -54,3 +54,39 @@ def test_response_metrics_average_over_whole_periods():
     assert m["u_mean"] == pytest.approx(4.4e-6, rel=2e-3)  # sampling of the last period's end: ~1/4000
     assert abs(np.mean(u) / 4.4e-6 - 1) > 0.02  # the plain mean over 3.4 periods is biased
     assert response_along_load("torque", disp, np.ones(3)) is not None and response_along_load("step", None, None) is None
+
+
+def test_mode_frequencies_of_a_noisy_bar_step_response():
+    """The free end of a fixed-free bar under a step load: modes f_n = (2n+1) f0 with amplitudes
+    8/(pi^2 (2n+1)^2), here with a slight dispersion (the higher modes 0.7 % and 1.5 % below
+    their harmonic values, as in a discrete bar), three and a quarter periods of f0, and noise."""
+    from common.numerics.beam_theory import mode_frequencies, response_metrics
+
+    rng = np.random.default_rng(3)
+    f = np.array([72408.0, 3 * 72408.0 * 0.993, 5 * 72408.0 * 0.985])
+    t = np.linspace(0.0, 3.25 / f[0], 4500)
+    a = 8 / np.pi**2 / np.array([1.0, 9.0, 25.0])
+    y = 0.083e-3 * (1 - (a[:, None] * np.cos(2 * np.pi * f[:, None] * t)).sum(axis=0))
+    y += 2e-3 * 0.083e-3 * rng.normal(size=t.size)  # 0.2 % of the static value, ~1/10 of the f2 amplitude
+    got = mode_frequencies(t, y, [f[0], 3 * f[0], 5 * f[0]])
+    # 0.1 %: well inside the 1 / 1.5 / 2 % goals; the windowed peaks alone miss f1, f2 by more (below)
+    assert got == pytest.approx(list(f), rel=1e-3)
+    m = response_metrics(t, y, higher_modes=(3, 5))
+    assert (m["f1"], m["f2"]) == pytest.approx((f[1], f[2]), rel=1e-3)
+    assert "f1" not in response_metrics(t, y)
+    # beyond Nyquist or a record too short: None
+    assert mode_frequencies(t[::400], y[::400], [f[0], 1e9])[1] is None
+    assert mode_frequencies(t[:8], y[:8], [f[0]]) == [None]
+
+
+def test_mode_frequencies_beat_the_spectrum_peaks_on_a_short_record():
+    """The reason for the joint fit: on 3.25 periods the windowed peak of the weak f2 line is pulled
+    by the f0 and f1 sidelobes."""
+    from common.numerics.beam_theory import _spectrum_peak, mode_frequencies
+
+    f = np.array([1000.0, 2990.0, 4950.0])
+    t = np.linspace(0.0, 3.25e-3, 3000)
+    y = np.cos(2 * np.pi * f[0] * t) + np.cos(2 * np.pi * f[1] * t) / 9 + np.sin(2 * np.pi * f[2] * t) / 25
+    peak = _spectrum_peak(t, y, 0.8 * 5000, 1.2 * 5000)
+    fit = mode_frequencies(t, y, [1000.0, 3000.0, 5000.0])[2]
+    assert abs(fit / f[2] - 1) < 1e-6 < abs(peak / f[2] - 1)  # exact sinusoids: the fit recovers them

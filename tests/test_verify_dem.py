@@ -20,6 +20,7 @@ pytestmark = pytest.mark.slow
 
 PAPER_DEM = {"validation-tension": (4.44e-6, 14235), "validation-bending": (5.86e-4, 1594),
              "validation-torsion": (2.34e-3, 9252), "paper-beam": (0.083e-3, 72408)}
+PAPER_DEM_MODES = {"paper-beam": (217246, 362072)}  # VALIDATION.md Table 4, paper DEM f1, f2 (Hz)
 RADIUS = os.environ.get("BDCOUPLE_VERIFY_RADIUS", "0.6mm")
 
 
@@ -32,11 +33,17 @@ def measure(name: str, radius: str, periods: float = 3.0, record_every: int = 5)
     run = run_local(scene, {"dem": beam}, record_every=record_every)
     y = response_along_load(ld.kind, run.series("dem", "free_end/displacement"),
                             run.series("dem", "free_end/rotation"))
-    res = response_metrics(run.series("dem", "time"), y)
+    tension = ld.kind == "step"
+    res = response_metrics(run.series("dem", "time"), y, higher_modes=(3, 5) if tension else ())
     f0, u = res["f0"], res["u_mean"]
-    return {"scene": name, "radius": radius, "particles": beam.n_dofs, "u_mean": u, "theory_u": th["u_mean"],
-            "f0": f0, "theory_f0": th["f0"], "u_err": u / th["u_mean"] - 1, "f0_err": f0 / th["f0"] - 1,
-            "steps": run.n_steps}
+    out = {"scene": name, "radius": radius, "particles": beam.n_dofs, "u_mean": u, "theory_u": th["u_mean"],
+           "f0": f0, "theory_f0": th["f0"], "u_err": u / th["u_mean"] - 1, "f0_err": f0 / th["f0"] - 1,
+           "steps": run.n_steps}
+    if tension:
+        for k in ("f1", "f2"):
+            out[k], out[f"theory_{k}"] = res[k], th[k]
+            out[f"{k}_err"] = res[k] / th[k] - 1 if res[k] else float("nan")
+    return out
 
 
 def table(rows) -> str:
@@ -47,6 +54,15 @@ def table(rows) -> str:
         lines.append(f"| {r['scene']} | {r['radius']} | {r['particles']} | {r['u_mean']:.4g} | {r['theory_u']:.4g} | "
                      f"{pu:.3g} | {r['u_err']:+.2%} | {r['f0']:.0f} | {r['theory_f0']:.0f} | {pf} | "
                      f"{r['f0_err']:+.2%} |")
+    modes = [r for r in rows if "f1" in r]
+    if modes:
+        lines += ["", "| scene | f1 (Hz) | theory | paper DEM | error | f2 (Hz) | theory | paper DEM | error |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for r in modes:
+            p1, p2 = PAPER_DEM_MODES.get(r["scene"], ("-", "-"))
+            lines.append(f"| {r['scene']} | {r['f1'] or float('nan'):.0f} | {r['theory_f1']:.0f} | {p1} | "
+                         f"{r['f1_err']:+.2%} | {r['f2'] or float('nan'):.0f} | {r['theory_f2']:.0f} | {p2} | "
+                         f"{r['f2_err']:+.2%} |")
     return "\n".join(lines)
 
 
@@ -60,4 +76,6 @@ def test_validation_beam_dem(name):
 def test_paper_beam_dem():
     r = measure("paper-beam", os.environ.get("BDCOUPLE_VERIFY_PAPER_RADIUS", "0.05mm"))
     print("\n" + table([r]))
+    # the DEM issue's goals (VALIDATION.md Table 4): U_mean 2 %, f0 1 %, f1 1.5 %, f2 2 %
     assert abs(r["u_err"]) < 0.02 and abs(r["f0_err"]) < 0.01, r
+    assert abs(r["f1_err"]) < 0.015 and abs(r["f2_err"]) < 0.02, r

@@ -879,13 +879,16 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
     d = _role_data(run, role) if role else None
     out = {"theory_u_mean": th["u_mean"], "theory_f0": th["f0"], "response": th["response"],
            "u_mean": None, "f0": None}
+    tension = ld.kind == "step"  # a bar in tension: the next longitudinal modes f1 = 3 f0, f2 = 5 f0 too
+    if tension:
+        out.update({"theory_f1": th["f1"], "theory_f2": th["f2"], "f1": None, "f2": None})
     if d is None:
         return out
     t = _array(d, "time")
     y = response_along_load(ld.kind, _array(d, "free_end/displacement"), _array(d, "free_end/rotation"))
     if t is None or y is None:
         return out
-    m_ = response_metrics(t, y)
+    m_ = response_metrics(t, y, higher_modes=(3, 5) if tension else ())
     out.update({k: v for k, v in m_.items() if v is not None})
     return out
 

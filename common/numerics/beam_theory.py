@@ -60,12 +60,19 @@ def response_along_load(kind: str, displacement: np.ndarray | None, rotation: np
     return np.asarray(displacement)[:, 1 if kind == "transverse" else 0]
 
 
-def response_metrics(t: np.ndarray, y: np.ndarray) -> dict:
+def response_metrics(t: np.ndarray, y: np.ndarray, higher_modes: tuple = ()) -> dict:
     """``f0`` (Hz, :func:`dominant_frequency`), ``u_mean`` (time mean over the whole periods of f0
     the record holds: a partial period biases it by up to the amplitude over the period count) and
-    ``u_mean_periods``."""
+    ``u_mean_periods``. ``higher_modes``: frequency ratios to f0 of further modes to measure (a
+    fixed-free bar in tension: (3, 5)); they come as ``f1``, ``f2``, ... from the joint fit
+    :func:`mode_frequencies` seeded at f0 and ratio * f0."""
     t, y = np.asarray(t, float), np.asarray(y, float)
     f0 = dominant_frequency(t, y)
+    extra = {}
+    if higher_modes:
+        found = mode_frequencies(t, y, [f0, *(r * f0 for r in higher_modes)]) if f0 else [None] * (
+            1 + len(higher_modes))
+        extra = {f"f{k}": found[k] for k in range(1, len(found))}
     sel = np.ones(t.size, bool)
     periods = None
     if f0 is not None and f0 > 0:
@@ -73,7 +80,7 @@ def response_metrics(t: np.ndarray, y: np.ndarray) -> dict:
         if n >= 1:
             sel = t <= t[0] + n / f0
             periods = n
-    return {"f0": f0, "u_mean": float(np.mean(y[sel])), "u_mean_periods": periods}
+    return {"f0": f0, "u_mean": float(np.mean(y[sel])), "u_mean_periods": periods, **extra}
 
 
 def dominant_frequency(t: np.ndarray, y: np.ndarray, pad: int = 16, refine: bool = True) -> float | None:
@@ -117,3 +124,69 @@ def dominant_frequency(t: np.ndarray, y: np.ndarray, pad: int = 16, refine: bool
     res = minimize_scalar(misfit, bounds=(0.8 * f_fft, 1.2 * f_fft), method="bounded",
                           options={"xatol": 1e-7 * f_fft})
     return float(res.x) if res.success else f_fft
+
+
+def _spectrum_peak(t: np.ndarray, y: np.ndarray, f_lo: float, f_hi: float, pad: int = 16) -> float | None:
+    """Frequency (Hz) of the largest peak of the Hann-windowed, zero-padded spectrum of y - mean in [f_lo, f_hi]."""
+    dt = float(np.median(np.diff(t)))
+    n = int(2 ** math.ceil(math.log2(y.size * pad)))
+    spec = np.abs(np.fft.rfft((y - y.mean()) * np.hanning(y.size), n))
+    freq = np.arange(spec.size) / (n * dt)
+    band = np.flatnonzero((freq >= f_lo) & (freq <= f_hi))
+    band = band[(band > 0) & (band < spec.size - 1)]
+    if band.size == 0:
+        return None
+    k = int(band[np.argmax(spec[band])])
+    a, b, c = np.log(spec[k - 1] + 1e-300), np.log(spec[k] + 1e-300), np.log(spec[k + 1] + 1e-300)
+    shift = 0.5 * (a - c) / (a - 2 * b + c) if (a - 2 * b + c) != 0 else 0.0
+    return float((k + shift) / (n * dt))
+
+
+def mode_frequencies(t: np.ndarray, y: np.ndarray, guesses, window: float = 0.2) -> list[float | None]:
+    """Frequencies (Hz) of several sinusoids in y(t), one near each guess (e.g. f0, 3 f0, 5 f0).
+
+    First guess for each: the largest spectral peak (:func:`_spectrum_peak`) within +-``window``
+    (relative) of it. Then all of them at once by nonlinear least squares (variable projection):
+    the frequencies minimise ``|y - B(f) c|`` with B = [1, cos(2 pi f_k t), sin(2 pi f_k t), ...]
+    and c the linear least-squares amplitudes, each frequency kept within its window. A joint
+    fit, because on a record of a few periods of f0 the sidelobes of the strong f0 line bias a
+    windowed peak of the weak higher modes (a step-loaded bar holds them at 1/9 and 1/25 of the
+    f0 amplitude). None for a frequency the record cannot resolve (above Nyquist, no peak) or
+    for all when the record is too short.
+    """
+    from scipy.optimize import least_squares
+
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    guesses = [float(g) for g in guesses]
+    if t.size < 16 or not np.all(np.isfinite(y)):
+        return [None] * len(guesses)
+    tt = t - t[0]
+    nyq = 0.5 / float(np.median(np.diff(t)))
+    start, keep = [], []
+    for g in guesses:
+        f = _spectrum_peak(t, y, (1 - window) * g, min((1 + window) * g, nyq)) if 0 < g < nyq else None
+        if f is not None:
+            start.append(f)
+            keep.append(len(start) - 1)
+        else:
+            keep.append(None)
+    if not start:
+        return [None] * len(guesses)
+    start = np.array(start)
+    used = [g for g, k in zip(guesses, keep) if k is not None]
+    lo = np.array([(1 - window) * g for g in used])
+    hi = np.array([min((1 + window) * g, nyq) for g in used])
+    start = np.clip(start, lo + 1e-12 * hi, hi - 1e-12 * hi)
+    scale = np.array(used)
+
+    def residual(p):
+        w = 2 * math.pi * p * scale
+        basis = np.column_stack([np.ones_like(tt)] + [fn(wk * tt) for wk in w for fn in (np.cos, np.sin)])
+        coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
+        return y - basis @ coef
+
+    res = least_squares(residual, start / scale, bounds=(lo / scale, hi / scale), x_scale=1e-3, xtol=1e-12,
+                        ftol=1e-14, gtol=1e-14, method="trf")
+    fitted = res.x * scale if res.success else start
+    return [None if k is None else float(fitted[k]) for k in keep]
