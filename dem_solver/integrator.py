@@ -31,6 +31,7 @@ import logging
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -40,6 +41,85 @@ from dem_solver.bonds import BondForceField, assemble_stiffness
 from dem_solver.state import BondSet, ParticleState, quat_from_rotvec, quat_multiply
 
 log = logging.getLogger(__name__)
+
+_JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+
+
+# ---------------------------------------------------------------------- fused kernels (arrays and scalars only)
+@numba.njit(**_JIT)
+def kick_drift(x, v, q, w, f, t, g, mass, inertia, dt):
+    """Step 1 in one pass: half-kicks (with g), drift, exact rotation q <- exp(dt w) q, renormalised.
+
+    x, v, w, f, t, g (n, 3); q (n, 4) unit (w, x, y, z); mass, inertia (n,); dt s. In place:
+    ``v += dt/2 (f/m + g)``, ``w += dt/2 t/I``, ``x += dt v``, ``q = quat(dt w) q / |.|``
+    (the left product by the rotation of angle |w| dt about w, world frame).
+    """
+    h = 0.5 * dt
+    for i in range(x.shape[0]):
+        im = h / mass[i]
+        ii = h / inertia[i]
+        for a in range(3):
+            v[i, a] += im * f[i, a] + h * g[i, a]
+            w[i, a] += ii * t[i, a]
+            x[i, a] += dt * v[i, a]
+        px = dt * w[i, 0]
+        py = dt * w[i, 1]
+        pz = dt * w[i, 2]
+        ang = math.sqrt(px * px + py * py + pz * pz)
+        if ang > 1e-4:
+            sc = math.sin(0.5 * ang) / ang
+        else:  # sin(a/2)/a by its Taylor series (relative error < 1e-17 below 1e-4 rad)
+            sc = 0.5 - ang * ang / 48.0
+        pw = math.cos(0.5 * ang)
+        px *= sc
+        py *= sc
+        pz *= sc
+        qw, qx, qy, qz = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
+        rw = pw * qw - px * qx - py * qy - pz * qz
+        rx = pw * qx + qw * px + (py * qz - pz * qy)
+        ry = pw * qy + qw * py + (pz * qx - px * qz)
+        rz = pw * qz + qw * pz + (px * qy - py * qx)
+        nrm = math.sqrt(rw * rw + rx * rx + ry * ry + rz * rz)
+        q[i, 0] = rw / nrm
+        q[i, 1] = rx / nrm
+        q[i, 2] = ry / nrm
+        q[i, 3] = rz / nrm
+
+
+@numba.njit(**_JIT)
+def add_loads_kick(v, w, f, t, f_ext, t_ext, fixed, mass, inertia, dt, has_f, has_t):
+    """Step 2's loads and step 3 in one pass: f += f_ext, t += t_ext (if has_f / has_t), f = t = 0 on
+    the ``fixed`` particles (int indices), then the half-kicks ``v += dt/2 f/m``, ``w += dt/2 t/I``."""
+    n = v.shape[0]
+    if has_f:
+        for i in range(n):
+            for a in range(3):
+                f[i, a] += f_ext[i, a]
+    if has_t:
+        for i in range(n):
+            for a in range(3):
+                t[i, a] += t_ext[i, a]
+    for k in range(fixed.shape[0]):
+        i = fixed[k]
+        for a in range(3):
+            f[i, a] = 0.0
+            t[i, a] = 0.0
+    h = 0.5 * dt
+    for i in range(n):
+        im = h / mass[i]
+        ii = h / inertia[i]
+        for a in range(3):
+            v[i, a] += im * f[i, a]
+            w[i, a] += ii * t[i, a]
+
+
+def _as_loads(a: np.ndarray | None, n: int) -> tuple[np.ndarray, bool]:
+    if a is None:
+        return np.zeros((1, 3)), False
+    a = np.ascontiguousarray(a, dtype=float)
+    if a.shape != (n, 3):
+        raise ValueError(f"external loads must have shape ({n}, 3), got {a.shape}")
+    return a, True
 
 
 @dataclass
@@ -70,6 +150,15 @@ class Dynamics:
     f_ext: np.ndarray | None = None
     t_ext: np.ndarray | None = None
     fixed: np.ndarray | None = None
+
+    def fixed_index(self) -> np.ndarray:
+        """The fixed particles as int64 indices (cached per ``fixed`` array)."""
+        key = self.fixed
+        cached = getattr(self, "_fixed_cache", None)
+        if cached is None or cached[0] is not key:
+            idx = np.zeros(0, np.int64) if key is None else np.flatnonzero(np.asarray(key)).astype(np.int64)
+            self._fixed_cache = (key, idx)
+        return self._fixed_cache[1]
 
     def update_forces(self, state: ParticleState) -> None:
         """f, t at the current state: bond forces plus the external loads (zero on fixed particles)."""
@@ -121,7 +210,21 @@ def predict(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
     On return ``state.v`` holds the predicted velocity v* (returned, a view),
     ``state.w`` the final angular velocity w_{n+1} (rotations are not
     constrained), ``dyn.f``, ``dyn.t`` the forces at x_{n+1}, q_{n+1}.
+    Two fused numba passes around the bond kernel (:func:`kick_drift`,
+    :func:`add_loads_kick`); :func:`predict_reference` is the same step in numpy.
     """
+    n = state.n
+    kick_drift(state.x, state.v, state.q, state.w, dyn.f, dyn.t, dyn.g, dyn.mass, dyn.inertia, float(dt))
+    dyn.field.forces(state.x, state.q, dyn.f, dyn.t)
+    f_ext, has_f = _as_loads(dyn.f_ext, n)
+    t_ext, has_t = _as_loads(dyn.t_ext, n)
+    add_loads_kick(state.v, state.w, dyn.f, dyn.t, f_ext, t_ext, dyn.fixed_index(), dyn.mass, dyn.inertia,
+                   float(dt), has_f, has_t)
+    return state.v
+
+
+def predict_reference(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
+    """Plain numpy reference of :func:`predict` (the same operations, array by array)."""
     h = 0.5 * dt
     inv_m = 1.0 / dyn.mass[:, None]
     inv_i = 1.0 / dyn.inertia[:, None]

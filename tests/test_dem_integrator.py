@@ -204,3 +204,38 @@ def test_uniform_weights_cancel_and_parallel_kernel_agrees():
         np.testing.assert_allclose(other.w, a.w, rtol=0, atol=1e-8 * np.abs(a.w).max())
     assert dem.critical_time_step(st0, bonds, bond_weight=alpha, mass=alpha * st0.mass,
                                   inertia=alpha * st0.inertia) == pytest.approx(2 * dt, rel=1e-6)
+
+
+@pytest.mark.parametrize("loads", [False, True])
+def test_fused_step_matches_the_numpy_reference(loads):
+    """The fused numba passes of predict against predict_reference (the same step in numpy), with
+    coupling accelerations, external loads and fixed particles, over several steps."""
+    rng = np.random.default_rng(7)
+    st_a, bonds = cluster(rng, (4, 3, 2))
+    kick(rng, st_a, strain=1e-3)
+    st_b = st_a.copy()
+    n = st_a.n
+    kw = {}
+    if loads:
+        fixed = np.zeros(n, bool)
+        fixed[:3] = True
+        kw = dict(f_ext=rng.normal(size=(n, 3)), t_ext=1e-5 * rng.normal(size=(n, 3)), fixed=fixed)
+        st_a.v[fixed] = st_b.v[fixed] = 0.0
+        st_a.w[fixed] = st_b.w[fixed] = 0.0
+    dyn_a, dyn_b = dem.init(st_a, bonds, **kw), dem.init(st_b, bonds, **kw)
+    dt = 0.3 * dem.critical_time_step(st_a, bonds)
+    for k in range(6):
+        g = rng.normal(size=(n, 3)) * 1e3
+        if loads:
+            g[:3] = 0.0  # as the beam does: no coupling correction on clamped particles
+        dem.predict(st_a, dyn_a, dt)
+        dem.predict_reference(st_b, dyn_b, dt)
+        dem.correct(st_a, dyn_a, dt, g)
+        dem.correct(st_b, dyn_b, dt, g)
+    # round-off only: the same operations in another order (scale: the largest value of each field)
+    for name in ("x", "v", "q", "w"):
+        a, b = getattr(st_a, name), getattr(st_b, name)
+        assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b)), name
+    assert np.max(np.abs(dyn_a.f - dyn_b.f)) <= 1e-9 * np.max(np.abs(dyn_b.f))
+    if loads:
+        assert np.all(st_a.v[:3] == 0.0) and np.all(st_a.w[:3] == 0.0)  # fixed particles never move
