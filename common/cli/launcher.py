@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 
 TERMINATE_GRACE = 4.0  # s between SIGTERM and SIGKILL when stopping the other processes
 POLL = 0.05  # s
+ROOT_CAUSE_GRACE = 2.0  # s a failing process gets to exit after another reported its death (names the cause)
 
 
 def bdcouple_command() -> list[str]:
@@ -141,6 +142,13 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
                 codes = {c.role: c.proc.poll() for c in children}
                 bad = [c for c in children if codes[c.role] not in (None, 0)]
                 if bad:
+                    if all(codes[c.role] == ParticipantDied.exit_code for c in bad):
+                        # only a report of another's death so far: give the root cause a moment to exit too
+                        grace = time.monotonic() + ROOT_CAUSE_GRACE
+                        while time.monotonic() < grace and any(c.proc.poll() is None for c in children):
+                            time.sleep(POLL)
+                        codes = {c.role: c.proc.poll() for c in children}
+                        bad = [c for c in children if codes[c.role] not in (None, 0)]
                     # the root cause is the one that did not just report another's death
                     bad.sort(key=lambda c: codes[c.role] == ParticipantDied.exit_code)
                     failed = bad[0]

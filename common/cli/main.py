@@ -98,9 +98,18 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: RUN/report)")
 
     st = sub.add_parser("study", help="parameter studies over the real processes (tables and figures)")
-    st.add_argument("what", choices=["weights", "packets"])
+    st.add_argument("what", choices=["weights", "packets", "speed-accuracy", "stability"])
+    st.add_argument("--scene", default=None, help="speed-accuracy, stability: the beam scene (default validation-tension)")
+    st.add_argument("--radius", default=None, help="speed-accuracy, stability: DEM mean radius, e.g. 0.6mm")
+    st.add_argument("--duration", default=None, help="speed-accuracy: simulated time of every run, e.g. 150us")
     st.add_argument("--out", type=Path, default=None, help="study folder (default: studies/<what>-<time>)")
     st.add_argument("--progress", action="store_true", help="show each run's progress bar")
+
+    ad = sub.add_parser("advise", help="choose and explain the coupling parameters (paper section 4.3)")
+    ad.add_argument("scene", help="scene name or file (run as model = coupled)")
+    ad.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ad.add_argument("--check", action="store_true", help="a short coupled test run; adjust h_B once by its deviation")
+    ad.add_argument("--reference", default="cnem", choices=["cnem", "dem"], help="reference model of --check")
 
     cb = sub.add_parser("calibrate", help="fit the DEM beam-bond micro parameters (E_mu, r_mu) to a macroscopic E, nu")
     cb.add_argument("--E", required=True, help="target Young's modulus, e.g. 72.5GPa")
@@ -235,9 +244,25 @@ def _cmd_study(a) -> int:
     from common.cli.study import default_study_dir, run_packet_study, run_weights_study
 
     out = a.out if a.out is not None else default_study_dir(a.what)
-    {"weights": run_weights_study, "packets": run_packet_study}[a.what](out, progress=a.progress)
+    if a.what in ("speed-accuracy", "stability"):
+        from common.cli import study_speed as ss
+
+        kw = {"radius": a.radius, "progress": a.progress, **({"scene_name": a.scene} if a.scene else {})}
+        if a.what == "speed-accuracy":
+            ss.run_speed_accuracy(out, duration=a.duration, **kw)
+        else:
+            ss.run_stability(out, **kw)
+    else:
+        {"weights": run_weights_study, "packets": run_packet_study}[a.what](out, progress=a.progress)
     print((out / "table.md").read_text(), end="")
     print(f"study folder: {out} (table.md, results.json, figure)")
+    return 0
+
+
+def _cmd_advise(a) -> int:
+    from common.cli.advise import advise
+
+    sys.stdout.write(advise(a.scene, a.overrides, check=a.check, reference=a.reference).text())
     return 0
 
 
@@ -288,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     role = a.command if a.command in ("dem", "cnem", "interface") else None
     _setup_logging(a.log_level, role)
     handlers = {"run": _cmd_run, "scenes": _cmd_scenes, "check": _cmd_check, "report": _cmd_report,
-                "bench": _cmd_bench, "study": _cmd_study, "index": _cmd_index, "verify": _cmd_verify, "calibrate": _cmd_calibrate, "dem": _cmd_participant, "cnem": _cmd_participant,
+                "bench": _cmd_bench, "study": _cmd_study, "index": _cmd_index, "verify": _cmd_verify, "calibrate": _cmd_calibrate, "advise": _cmd_advise, "dem": _cmd_participant, "cnem": _cmd_participant,
                 "interface": _cmd_participant}
     try:
         return handlers[a.command](a)

@@ -1,0 +1,391 @@
+"""``bdcouple study speed-accuracy`` and ``bdcouple study stability`` (3D beams, real processes).
+
+*speed-accuracy* runs, on one validation beam and in one sitting, the full
+DEM, the full CNEM and several coupled settings, and plots each run's wall
+time (x) against its error (y): the relative L2 error of the free-end
+response history against the full-DEM run's, over the common record.  The
+Pareto front (no other run both faster and more accurate) is marked.  Every
+point is measured on this machine in the same invocation: a warm-up pass
+first builds and caches every packing, so the timed pass measures what a user
+waits for with the caches warm (process start-up, set-up, stepping, output).
+
+*stability* measures, for the full DEM, the full CNEM and the coupled beam,
+the largest stable time step against the predicted critical one (runs at
+dt = f dt_crit with ``time.allow_unstable``), the coupled run's
+conditioning and behaviour as eps -> 0 and for L2 coupling (l = 0) with a
+fine mediator, what a scene outside the allowed range gets, and a 1D packet
+above the CNEM cutoff.  Every run's outcome is read back from the run folder
+as the project reports it (status, failing process, its message), so the
+table shows how each failure is reported, not only where it happens.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import BdcoupleError
+from common.io.results import read_run
+from common.io.scene import Scene, load_scene
+
+log = logging.getLogger(__name__)
+
+SPEED_SCENE = "validation-tension"
+# (label, overrides) of the coupled settings; the references are added in front
+COUPLED_SETTINGS = (
+    ("coupled, DEM on 1/5 (paper: L_B 10 mm, h_B 5 mm)", ["regions.dem_start=80mm", "coupling.L_B=10mm",
+                                                          "coupling.h_B=5mm"]),
+    ("coupled, DEM on 1/5, h_B 2.5 mm", ["regions.dem_start=80mm", "coupling.L_B=10mm", "coupling.h_B=2.5mm"]),
+    ("coupled, DEM on 1/5, L_B 5 mm", ["regions.dem_start=80mm", "coupling.L_B=5mm", "coupling.h_B=2.5mm"]),
+    ("coupled, DEM on 1/10, L_B 5 mm", ["regions.dem_start=90mm", "coupling.L_B=5mm", "coupling.h_B=2.5mm"]),
+    ("coupled, DEM on 2/5, L_B 10 mm", ["regions.dem_start=60mm", "coupling.L_B=10mm", "coupling.h_B=5mm"]),
+)
+
+
+# ----------------------------------------------------------------------------- shared helpers
+def free_end_history(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(t, y): the free-end response along the load of a 3D beam run (the DEM's when there is one)."""
+    from common.io.scene import loads_scene
+    from common.numerics.beam_theory import response_along_load
+
+    run = read_run(run_dir)
+    scene = loads_scene(run["scene"])
+    for role in ("dem", "cnem"):
+        d = run.get(role)
+        if d is None or "time" not in d:
+            continue
+        y = response_along_load(scene.load.kind, d.get("free_end/displacement"), d.get("free_end/rotation"))
+        if y is not None:
+            return np.asarray(d["time"], dtype=float), np.asarray(y, dtype=float)
+    raise BdcoupleError(f"{run_dir}: no free-end history")
+
+
+def history_rel_l2(t: np.ndarray, y: np.ndarray, t_ref: np.ndarray, y_ref: np.ndarray) -> float:
+    """||y - y_ref||_2 / ||y_ref||_2 over the common time span, both resampled linearly on 4000 instants."""
+    t0, t1 = max(t[0], t_ref[0]), min(t[-1], t_ref[-1])
+    if not t1 > t0:
+        raise BdcoupleError("the two histories share no time span")
+    g = np.linspace(t0, t1, 4000)
+    a, b = np.interp(g, t, y), np.interp(g, t_ref, y_ref)
+    nb = float(np.linalg.norm(b))
+    if nb == 0:
+        raise BdcoupleError("the reference history is identically zero")
+    return float(np.linalg.norm(a - b) / nb)
+
+
+def pareto_front(times: list[float], errors: list[float]) -> list[int]:
+    """Indices of the points no other point beats in both wall time and error (ties kept), by time."""
+    idx = sorted(range(len(times)), key=lambda i: (times[i], errors[i]))
+    front, best = [], float("inf")
+    for i in idx:
+        if errors[i] < best:
+            front.append(i)
+            best = errors[i]
+    return front
+
+
+def _launch(scene: Scene, run_dir: Path, progress: bool) -> tuple[int, Path]:
+    from common.cli.launcher import launch
+
+    return launch(scene, run_dir.parent, progress=progress, run_dir=run_dir)
+
+
+def _summary(run_dir: Path) -> dict:
+    from common.io.report import summarize
+
+    return summarize(run_dir)
+
+
+def _outcome(code: int, run_dir: Path) -> tuple[str, str]:
+    """(status, message) as the project reported the run: ok, or the failing process and its error."""
+    if code == 0:
+        return "ok", ""
+    try:
+        run = read_run(run_dir)
+    except (FileNotFoundError, BdcoupleError) as exc:
+        return f"exit {code}", str(exc)
+    failed = run.get("attrs", {}).get("failed_role")
+    msgs = [f"{r}: {run[r]['attrs'].get('error')}" for r in run.get("roles", [])
+            if run[r]["attrs"].get("status") == "error" and run[r]["attrs"].get("error")]
+    first = next((m for m in msgs if failed and m.startswith(failed)), msgs[0] if msgs else "")
+    return f"exit {code}" + (f" ({failed})" if failed else ""), first
+
+
+# ----------------------------------------------------------------------------- speed against accuracy
+@dataclass
+class SpeedRow:
+    label: str
+    model: str
+    overrides: list
+    wall_s: float
+    loop_s: float
+    steps: int
+    particles: int | None
+    rel_l2: float | None
+    u_mean_err: float | None
+    f0_err: float | None
+    overhead: float | None
+    split: dict = field(default_factory=dict)
+
+
+def speed_accuracy_runs(radius: str | None) -> list[tuple[str, list[str]]]:
+    base = [f"dem.mean_radius={radius}"] if radius else []
+    runs = [("full DEM", base + ["model=dem"]), ("full CNEM", base + ["model=cnem"])]
+    runs += [(label, base + ["model=coupled"] + ov) for label, ov in COUPLED_SETTINGS]
+    return runs
+
+
+def run_speed_accuracy(out_dir: Path, scene_name: str = SPEED_SCENE, radius: str | None = None,
+                       duration: str | None = None, settings=None, progress: bool = False) -> list[SpeedRow]:
+    """Run the study; write results.json, table.md and speed_accuracy.png into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = settings if settings is not None else speed_accuracy_runs(radius)
+    if duration:
+        runs = [(label, ov + [f"time.duration={duration}"]) for label, ov in runs]
+    scenes = [(label, load_scene(scene_name, ov), ov) for label, ov in runs]
+    # warm-up: one short run per setting builds and caches its packing (and the numba kernels)
+    for i, (label, scene, ov) in enumerate(scenes):
+        warm = load_scene(scene_name, ov + ["time.duration=1e-9"])
+        code, d = _launch(warm, out_dir / "warmup" / f"run{i}", False)
+        if code:
+            raise BdcoupleError(f"warm-up run of '{label}' failed ({d}): {_outcome(code, d)[1]}")
+    rows: list[SpeedRow] = []
+    dirs = []
+    for i, (label, scene, ov) in enumerate(scenes):
+        log.info("speed-accuracy: %s", label)
+        t0 = time.perf_counter()
+        code, d = _launch(scene, out_dir / f"run{i}", progress)
+        wall = time.perf_counter() - t0
+        if code:
+            raise BdcoupleError(f"run '{label}' failed ({d}): {_outcome(code, d)[1]}")
+        s = _summary(d)
+        ts = s.get("time_split") or {}
+        loop = max((v["loop_s"] for k, v in ts.items() if isinstance(v, dict) and "loop_s" in v), default=None)
+        run = read_run(d)
+        x_dem = run["dem"].get("fields/x") if "dem" in run.get("roles", []) else None
+        n_part = None if x_dem is None else int(np.shape(x_dem)[0])
+        rows.append(SpeedRow(label, scene.model, ov, wall, loop, int(s["steps"]),
+                             int(n_part) if n_part is not None else None, None,
+                             _rel(s.get("u_mean"), s.get("theory_u_mean")), _rel(s.get("f0"), s.get("theory_f0")),
+                             ts.get("coupling_overhead_fraction"),
+                             {k: v for k, v in ts.items() if isinstance(v, dict)}))
+        dirs.append(d)
+    ref = next(i for i, r in enumerate(rows) if r.model == "dem")
+    t_ref, y_ref = free_end_history(dirs[ref])
+    for r, d in zip(rows, dirs):
+        t, y = free_end_history(d)
+        r.rel_l2 = history_rel_l2(t, y, t_ref, y_ref)
+    (out_dir / "results.json").write_text(json.dumps([asdict(r) for r in rows], indent=2))
+    (out_dir / "table.md").write_text(format_speed_table(rows, scene_name))
+    plot_speed_accuracy(rows, out_dir / "speed_accuracy.png", scene_name)
+    return rows
+
+
+def _rel(value, ref):
+    return None if value is None or not ref else float(value / ref - 1.0)
+
+
+def _pct(x, digits=2):
+    return "–" if x is None else f"{100 * x:+.{digits}f} %"
+
+
+def format_speed_table(rows: list[SpeedRow], scene_name: str) -> str:
+    ref = next(r for r in rows if r.model == "dem")
+    front = set(pareto_front([r.wall_s for r in rows], [max(r.rel_l2, 1e-6) for r in rows]))
+    lines = [f"# Speed against accuracy: {scene_name}", "",
+             "Error: relative L2 of the free-end history against the full-DEM run; wall: the whole run "
+             "(process start-up, set-up, stepping, output) with the packings cached; speed-up: full-DEM wall / wall; "
+             "overhead: the share of the coupled step the interface and the messaging take (the slower solver's wait).",
+             "",
+             "| run | particles | steps | wall (s) | speed-up | rel L2 vs full DEM | u_mean vs theory | f0 vs theory "
+             "| overhead | Pareto |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for i, r in enumerate(rows):
+        ovh = "–" if r.overhead is None else f"{100 * r.overhead:.1f} %"
+        lines.append(f"| {r.label} | {r.particles if r.particles is not None else '–'} | {r.steps} | {r.wall_s:.1f} | "
+                     f"{ref.wall_s / r.wall_s:.2f}x | {100 * r.rel_l2:.2f} % | {_pct(r.u_mean_err)} | "
+                     f"{_pct(r.f0_err)} | {ovh} | {'yes' if i in front else ''} |")
+    lines += ["", "Time split per process (ms per step; share of the step loop):", ""]
+    for r in rows:
+        parts = []
+        for role in ("dem", "cnem", "interface"):
+            v = r.split.get(role)
+            if v:
+                fr = ", ".join(f"{k[:-9]} {100 * x:.0f} %" for k, x in sorted(v.items()) if k.endswith("_fraction"))
+                parts.append(f"{role} {1e3 * v['step_s']:.2f} ms ({fr})")
+        lines.append(f"- {r.label}: " + "; ".join(parts))
+    return "\n".join(lines) + "\n"
+
+
+def plot_speed_accuracy(rows: list[SpeedRow], path: Path, scene_name: str) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8.5, 5.5))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    floor = 1e-4  # the full-DEM reference has zero error: drawn on the floor of the log axis
+    x = [r.wall_s for r in rows]
+    y = [max(r.rel_l2, floor) for r in rows]
+    colours = {"dem": "C0", "cnem": "C1", "coupled": "C2"}
+    for r, xi, yi in zip(rows, x, y):
+        ax.scatter([xi], [yi], color=colours.get(r.model, "k"), s=40, zorder=3)
+        ax.annotate(r.label, (xi, yi), textcoords="offset points", xytext=(6, 4), fontsize=7)
+    front = pareto_front(x, y)
+    ax.step([x[i] for i in front], [y[i] for i in front], where="post", color="k", lw=1, ls="--",
+            label="Pareto front")
+    ax.axhline(0.02, color="C3", lw=0.8, ls=":", label="2 % (the coupled goal)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("wall time [s] (same machine, same invocation)")
+    ax.set_ylabel("relative L2 error of the free-end history vs full DEM")
+    ax.set_title(f"speed against accuracy: {scene_name} (full DEM drawn at {floor:g})", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+# ----------------------------------------------------------------------------- stability
+STABILITY_SCENE = "validation-tension"
+DT_FACTORS = (0.95, 0.99, 1.01, 1.05, 1.2)
+STABILITY_STEPS = 800  # an unstable mode at 1.01 dt_crit grows ~1.2x a step: 800 steps lift round-off past blow-up
+EPSILONS = (0.05, 0.005, 0.0005, 5e-5)
+COUPLED_DURATION = "150us"  # two periods of the validation beam's f0: enough for u_mean, Cond and the residual
+MAX_FACTOR = 3.0  # stop looking for the failing step above 3 dt_crit
+
+
+@dataclass
+class StabilityRow:
+    method: str
+    parameter: str
+    value: str
+    outcome: str
+    message: str
+    cond_A: float | None = None
+    residual: float | None = None
+    detail: str = ""
+
+
+def _critical_steps(scene_name: str, base: list[str], out_dir: Path) -> dict[str, float]:
+    """Predicted critical steps (s) per model: from a one-step run of each (dt = safety dt_crit)."""
+    crit = {}
+    for model in ("dem", "cnem", "coupled"):
+        sc = load_scene(scene_name, base + [f"model={model}", "time.duration=1e-9"])
+        code, d = _launch(sc, out_dir / f"crit-{model}", False)
+        if code:
+            raise BdcoupleError(f"critical-step run of {model} failed: {_outcome(code, d)[1]}")
+        run = read_run(d)
+        if model == "coupled":
+            a = run["interface"]["attrs"]
+            crit["coupled"] = min(float(a["dt_crit_dem"]), float(a["dt_crit_cnem"]))
+            crit["coupled_dem"], crit["coupled_cnem"] = float(a["dt_crit_dem"]), float(a["dt_crit_cnem"])
+        else:
+            crit[model] = float(run[model]["attrs"]["dt"]) / sc.time.safety
+    return crit
+
+
+def run_stability(out_dir: Path, scene_name: str = STABILITY_SCENE, radius: str | None = None,
+                  factors=DT_FACTORS, epsilons=EPSILONS, junction: bool = True,
+                  progress: bool = False) -> list[StabilityRow]:
+    """Run the stability study; write results.json and table.md into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    base = [f"dem.mean_radius={radius}"] if radius else []
+    crit = _critical_steps(scene_name, base, out_dir)
+    rows: list[StabilityRow] = []
+    for model in ("dem", "cnem", "coupled"):
+        largest = None
+        todo = list(factors)
+        while todo:
+            f = todo.pop(0)
+            dt = f * crit[model]
+            ov = base + [f"model={model}", f"time.dt={dt!r}", "time.allow_unstable=true",
+                         f"time.duration={STABILITY_STEPS * dt!r}"]
+            code, d = _launch(load_scene(scene_name, ov), out_dir / f"dt-{model}-{f}", progress)
+            outcome, msg = _outcome(code, d)
+            if code == 0:
+                largest = f if largest is None or f > largest else largest
+                if not todo and f < MAX_FACTOR:  # still stable at the last factor: find where it fails
+                    todo.append(round(f * 1.25, 4))
+            rows.append(StabilityRow(model, "dt / dt_crit (predicted)", f"{f:g}", outcome, msg,
+                                     detail=f"dt_crit {crit[model]:.4g} s"))
+        rows.append(StabilityRow(model, "largest stable dt / dt_crit", "–",
+                                 "–" if largest is None else f"{largest:g}", "",
+                                 detail=("coupled: dt_crit = min(dem %.4g s, cnem %.4g s)"
+                                         % (crit["coupled_dem"], crit["coupled_cnem"])) if model == "coupled" else ""))
+    # eps -> 0 (the weights' floor): conditioning and behaviour
+    short = [f"time.duration={COUPLED_DURATION}"]
+    for eps in epsilons:
+        ov = base + short + ["model=coupled", f"coupling.eps={eps}"]
+        rows.append(_coupled_row(scene_name, ov, "coupling.eps", f"{eps:g}", out_dir / f"eps-{eps}", progress))
+    # eps = 0 is outside the scene's range: refused before anything starts
+    rows.append(_scene_error_row(scene_name, base + ["model=coupled", "coupling.eps=0"], "coupling.eps", "0"))
+    # L2 coupling (l = 0) with a fine mediator against H1 (l = h_B)
+    fine = load_scene(scene_name, base).dem.mean_radius * 2
+    for l_val, name in (("0", "L2 (l = 0)"), ("auto", "H1 (l = h_B)")) if junction else ():
+        ov = base + short + ["model=coupled", f"coupling.h_B={fine!r}", f"coupling.l={l_val}"]
+        rows.append(_coupled_row(scene_name, ov, f"{name}, fine mediator h_B = 2 R", f"{fine * 1e3:g} mm",
+                                 out_dir / f"l-{l_val}", progress))
+    # above the CNEM cutoff (1D packet, k h_C = 4 > pi)
+    rows.append(_cutoff_row(out_dir / "cutoff", progress))
+    (out_dir / "results.json").write_text(json.dumps([asdict(r) for r in rows], indent=2))
+    (out_dir / "table.md").write_text(format_stability_table(rows, scene_name, crit))
+    return rows
+
+
+def _coupled_row(scene_name, ov, parameter, value, run_dir, progress) -> StabilityRow:
+    code, d = _launch(load_scene(scene_name, ov), run_dir, progress)
+    outcome, msg = _outcome(code, d)
+    cond = res = None
+    detail = ""
+    try:
+        s = _summary(d)
+        cond, res = s.get("cond_A"), s.get("max_constraint_residual")
+        if s.get("u_mean") is not None and s.get("theory_u_mean"):
+            detail = f"u_mean {_pct(_rel(s['u_mean'], s['theory_u_mean']))}, drift {s.get('energy_drift', 0):.2g}"
+        if s.get("dt"):
+            detail += f", dt {s['dt']:.3g} s ({s.get('steps')} steps)"
+    except Exception as exc:  # a failed run may not have a summary
+        detail = f"no summary: {exc}"
+    return StabilityRow("coupled", parameter, value, outcome, msg, cond, res, detail)
+
+
+def _scene_error_row(scene_name, ov, parameter, value) -> StabilityRow:
+    cmd = [sys.executable, "-m", "common.cli.main", "check", scene_name] + [x for o in ov for x in ("--set", o)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    msg = (p.stderr.strip().splitlines() or [""])[-1].split("bdcouple: ", 1)[-1]  # without the log prefix
+    return StabilityRow("coupled", parameter, value, f"exit {p.returncode} (scene refused)", msg)
+
+
+def _cutoff_row(run_dir, progress) -> StabilityRow:
+    from common.cli.study import packet_scene
+
+    code, d = _launch(packet_scene(4.0, "cubic"), run_dir, progress)
+    outcome, msg = _outcome(code, d)
+    s = _summary(d) if code == 0 else {}
+    detail = (f"reflected {100 * s['reflected_energy_fraction']:.2f} %, transmitted "
+              f"{100 * s['transmitted_energy_fraction']:.2f} % of the packet energy") if s else ""
+    return StabilityRow("coupled 1D", "packet above the CNEM cutoff", "k h_C = 4", outcome, msg,
+                        s.get("cond_A"), s.get("max_constraint_residual"), detail)
+
+
+def format_stability_table(rows: list[StabilityRow], scene_name: str, crit: dict) -> str:
+    lines = [f"# Stability: {scene_name}", "",
+             "Predicted critical steps: " + ", ".join(f"{k} {v:.4g} s" for k, v in crit.items()) + ". "
+             f"Each dt run: {STABILITY_STEPS} steps at dt = f dt_crit with time.allow_unstable = true.", "",
+             "| method | parameter | value | outcome | how it is reported | Cond(A) | residual (m/s) | detail |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        cond = "–" if r.cond_A is None else f"{r.cond_A:.3g}"
+        res = "–" if r.residual is None else f"{r.residual:.2g}"
+        msg = r.message.replace("|", "/") or ("ran to the end" if r.outcome == "ok" else "")
+        lines.append(f"| {r.method} | {r.parameter} | {r.value} | {r.outcome} | {msg} | {cond} | {res} | "
+                     f"{r.detail} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,72 @@
+"""The speed-accuracy and stability studies: their measures (unit) and one small real-process pass."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.cli.study_speed import (SpeedRow, format_speed_table, history_rel_l2, pareto_front,
+                                    run_speed_accuracy, run_stability)
+
+
+def test_rel_l2_against_analytic_values():
+    t = np.linspace(0.0, 1e-4, 801)
+    y = np.sin(2 * math.pi * 2e4 * t)
+    assert history_rel_l2(t, y, t, y) == 0.0
+    assert history_rel_l2(t, 1.01 * y, t, y) == pytest.approx(0.01, rel=1e-9)  # a uniform 1 % error is 1 %
+    # a record sampled on another grid: linear resampling errors only (~(omega dt)^2 / 8 of the amplitude)
+    t2 = np.linspace(0.0, 1e-4, 1201)
+    assert history_rel_l2(t2, np.sin(2 * math.pi * 2e4 * t2), t, y) < 2e-3
+    # only the common span counts: a reference twice as long is cut to the shorter record
+    t_long = np.linspace(0.0, 2e-4, 1601)
+    assert history_rel_l2(t, y, t_long, np.sin(2 * math.pi * 2e4 * t_long)) < 2e-3
+
+
+def test_pareto_front():
+    times = [10.0, 2.0, 3.0, 4.0, 1.0]
+    errors = [0.0, 0.05, 0.01, 0.02, 0.5]
+    # 1.0 (fastest), 2.0 (better than 1.0), 3.0 (better still), 10.0 (exact); 4.0 is beaten by 3.0
+    assert pareto_front(times, errors) == [4, 1, 2, 0]
+
+
+def _row(label, model, wall, err):
+    return SpeedRow(label, model, [], wall, wall, 100, 10, err, 0.01, -0.001, 0.1 if model == "coupled" else None)
+
+
+def test_speed_table_ratios():
+    rows = [_row("full DEM", "dem", 40.0, 0.0), _row("coupled", "coupled", 10.0, 0.015)]
+    table = format_speed_table(rows, "beam")
+    assert "| coupled | 10 | 100 | 10.0 | 4.00x | 1.50 % |" in table
+    assert "| full DEM | 10 | 100 | 40.0 | 1.00x | 0.00 % |" in table
+
+
+@pytest.mark.integration
+def test_speed_accuracy_pass_over_real_processes(tmp_path):
+    """Two runs of a coarse validation beam: full DEM (the reference) and the paper's coupled setting."""
+    settings = [("full DEM", ["dem.mean_radius=2mm", "model=dem", "time.duration=40us"]),
+                ("coupled", ["dem.mean_radius=2mm", "model=coupled", "time.duration=40us"])]
+    rows = run_speed_accuracy(tmp_path / "sa", settings=settings)
+    assert [r.model for r in rows] == ["dem", "coupled"]
+    assert rows[0].rel_l2 == 0.0  # the reference against itself
+    assert 0 < rows[1].rel_l2 < 1  # a real, finite deviation
+    assert rows[1].overhead is not None and 0 < rows[1].overhead < 1
+    for name in ("table.md", "results.json", "speed_accuracy.png"):
+        assert (tmp_path / "sa" / name).stat().st_size > 0
+
+
+@pytest.mark.integration
+def test_stability_failures_are_reported(tmp_path):
+    """Above the predicted critical step the run stops with the blow-up named; below it, it runs."""
+    rows = run_stability(tmp_path / "st", radius="2mm", factors=(0.95, 1.2), epsilons=(), junction=False)
+    by = {(r.method, r.parameter, r.value): r for r in rows}
+    for model in ("dem", "cnem", "coupled"):
+        assert by[(model, "dt / dt_crit (predicted)", "0.95")].outcome == "ok"
+        bad = by[(model, "dt / dt_crit (predicted)", "1.2")]
+        assert bad.outcome.startswith("exit 4") and "blow-up detected" in bad.message, bad  # launcher: 4 = a process failed
+    refused = by[("coupled", "coupling.eps", "0")]
+    assert refused.outcome.startswith("exit 2") and "eps" in refused.message
+    cutoff = next(r for r in rows if r.parameter == "packet above the CNEM cutoff")
+    assert cutoff.outcome == "ok"
+    assert float(cutoff.detail.split("reflected ")[1].split(" %")[0]) > 99.0  # above the cutoff nothing enters the bar
+    assert (tmp_path / "st" / "table.md").exists()
