@@ -55,11 +55,11 @@ import scipy.sparse.linalg as spla
 from common.errors import SceneError, SolverError
 from common.io.scene import Scene
 from common.numerics.beam_theory import energy_scale, scene_theory
-from common.numerics.nn3d import Triangulation
+from common.numerics.nn3d import Triangulation, carve
 from common.numerics.model1d import default_checkpoints
 from common.numerics.scni import NodalIntegration, _elastic, lame, lumped_mass, scni, stiffness
 from common.numerics.weights import continuum_weight
-from cnem_solver.nodes import NodeSet, cylinder_nodes
+from cnem_solver.nodes import NodeSet, NotchedBox, cylinder_nodes, notched_box_nodes
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,27 @@ _EX = np.array([1.0, 0.0, 0.0])
 def theory(scene: Scene) -> dict:
     """Static free-end response and first frequency of the scene's fixed-free beam (VALIDATION.md)."""
     return scene_theory(scene)
+
+
+def notched_box(scene: Scene) -> NotchedBox:
+    """The scene's notched-box domain (geometry kind ``notched-box``), m."""
+    g = scene.geometry
+    return NotchedBox(g.length, g.width, g.height, g.notch_x, g.notch_width, g.notch_depth, sides=g.notch_sides)
+
+
+def notched_box_theory(scene: Scene) -> dict:
+    """Estimates for the notched box under an axial step (``u_mean`` m, ``f0`` Hz): the 1D
+    (uniform stress per section) elongation F/E ((L - w)/A + w/A_lig), A = W H, A_lig the
+    ligament section, and the un-notched quarter-wave c / (4 L). The 1D value is short of the
+    3D one by the notch's stress concentration (plus, for a one-sided notch, the bending of
+    the eccentric ligament); other loads: None."""
+    g, m, ld = scene.geometry, scene.material, scene.load
+    box = notched_box(scene)
+    A, A_lig = g.width * g.height, g.width * box.ligament
+    u = None
+    if ld.kind == "step":
+        u = ld.magnitude / m.E * ((g.length - g.notch_width) / A + g.notch_width / A_lig)
+    return {"u_mean": u, "f0": math.sqrt(m.E / m.rho) / (4 * g.length), "response": "axial displacement"}
 
 
 def face_areas(tri: Triangulation, on_face: np.ndarray) -> np.ndarray:
@@ -213,6 +234,10 @@ class CnemBeam3D:
 
     def energy_scale(self) -> float:
         """Initial kinetic energy plus twice the load's static work, J (blow-up detection)."""
+        th = getattr(self, "_theory", None)
+        if th is not None:                                    # notched box: its own estimate
+            u = th["u_mean"]
+            return float(self.kinetic_energy() + (2.0 * abs(self.scene.load.magnitude * u) if u else 0.0))
         return energy_scale(self.scene, self.kinetic_energy())
 
     def bridge_description(self) -> dict:
@@ -387,8 +412,8 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
     jitter; ``surface`` the radial scaling of the node set (:mod:`cnem_solver.nodes`);
     ``merge_ratio`` is passed to :func:`~common.numerics.scni.scni`.
     """
-    if scene.dim != 3 or scene.geometry.kind != "cylinder":
-        raise SceneError("geometry.kind", scene.geometry.kind, "cylinder (dim = 3) for the 3D CNEM beam")
+    if scene.dim != 3 or scene.geometry.kind not in ("cylinder", "notched-box"):
+        raise SceneError("geometry.kind", scene.geometry.kind, "cylinder or notched-box (dim = 3) for the 3D CNEM beam")
     if not stabilisation >= 0:
         raise SolverError(f"the CNEM stabilisation a must be >= 0, got {stabilisation!r}")
     if mass not in MASSES:
@@ -397,11 +422,22 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
     g, mat, h = scene.geometry, scene.material, scene.cnem.h
     x_lo, x_hi = scene.cnem_extent
     L = x_hi - x_lo
-    nodes = cylinder_nodes(L, g.diameter, h, x0=x_lo, seed=seed, surface=surface)
-    tri = Triangulation(nodes.x)
+    notched = g.kind == "notched-box"
+    if notched:
+        if scene.model != "cnem":
+            raise SceneError("model", scene.model, "cnem for a notched-box")
+        box = notched_box(scene)
+        nodes = notched_box_nodes(box, h, seed=seed)
+        tri, _ = carve(nodes.x, box)
+    else:
+        nodes = cylinder_nodes(L, g.diameter, h, x0=x_lo, seed=seed, surface=surface)
+        tri = Triangulation(nodes.x)
     ni = scni(tri, merge_ratio=merge_ratio)
     m_dof = lumped_mass(ni, mat.rho)
     x = nodes.x
+    if mass == "inertia" and notched:
+        log.info("notched-box: lumped mass rho V_L (the inertia matching is for cylinders)")
+        mass = "lumped"
     if mass == "inertia":
         polar = mat.rho * math.pi * g.diameter**4 / 32 * L
         m_dof = np.repeat(inertia_matched_mass(m_dof[0::3], x, polar), 3)
@@ -446,6 +482,8 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
                       loaded=loaded, face_weight=w, load_dir=share, checkpoints=cps,
                       stabilisation=float(stabilisation), x0=x.copy(), alpha=alpha, bridge=bridge,
                       in_zone=in_zone, free_end=free_end)
+    if notched:
+        beam._theory = notched_box_theory(scene)
     if coupled:
         log.info("cnem bridging: %d bridge nodes, %d in the zone, alpha in [%.3g, %.3g]", bridge.size,
                  int(in_zone.sum()), float(alpha.min()), float(alpha.max()))
@@ -454,7 +492,8 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
     log.info("cnem beam: %d nodes, %d tetrahedra, %d integration points, a = %g, %s mass, %d clamped, "
              "%d loaded, volume %.6g m^3 (cylinder %.6g), built in %.2f s", n, len(tri.tets), ni.n_points,
              stabilisation, mass,
-             int(clamped.sum()), loaded.size, float(ni.volumes.sum()), math.pi * g.diameter**2 / 4 * L,
+             int(clamped.sum()), loaded.size, float(ni.volumes.sum()),
+             notched_box(scene).volume if notched else math.pi * g.diameter**2 / 4 * L,
              _time.perf_counter() - t0)
     return beam
 

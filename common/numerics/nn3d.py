@@ -210,6 +210,13 @@ class Triangulation:
         h = float(np.median(np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)))
         bad = vol <= min_volume * h**3
         if bad.any():
+            # flat tetrahedra on the boundary (qhull's slivers on a planar hull face of a long
+            # box): dropping them does not change the domain; interior ones are refused below
+            keep = _peel_flat_boundary(tets, bad)
+            if not keep.all():
+                log.debug("triangulation: dropped %d flat boundary tetrahedra", int((~keep).sum()))
+                tets, vol, bad = tets[keep], vol[keep], bad[keep]
+        if bad.any():
             raise SolverError(
                 f"{int(bad.sum())} of {len(tets)} tetrahedra have (near) zero volume "
                 f"(min {vol.min() / h**3:.3g} h^3 < {min_volume:g} h^3): cospherical or coplanar nodes; "
@@ -449,6 +456,21 @@ def carve(x: np.ndarray, domain, *, tol: float = 1e-9, **kwargs) -> tuple["Trian
     log.debug("carve: kept %d of %d Delaunay tets, %d cut faces, volume error %.2g, area error %.2g",
               info.n_kept, info.n_delaunay, n_cut, vol_err, area_err)
     return tri, info
+
+
+def _peel_flat_boundary(tets: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """Keep-mask (nt,) removing, repeatedly, the ``flat`` tetrahedra that have a boundary face."""
+    keep = np.ones(len(tets), bool)
+    for _ in range(64):
+        idx = np.nonzero(keep)[0]
+        f = np.sort(tets[idx][:, _FACE_LOCAL], axis=2).reshape(-1, 3)
+        _, inv, cnt = np.unique(f, axis=0, return_inverse=True, return_counts=True)
+        on_bnd = (cnt[inv.ravel()] == 1).reshape(-1, 4).any(axis=1)
+        drop = idx[on_bnd & flat[idx]]
+        if not drop.size:
+            break
+        keep[drop] = False
+    return keep
 
 
 def _circumspheres(x: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
