@@ -731,9 +731,38 @@ def _compact(x: np.ndarray, rf: np.ndarray, lists: _Lists, s0: float, target: fl
             "mean_overlap": history[-1][1], "s": float(state[0])}
 
 
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """The 21 low bits of v (uint64) spread to every third bit (bit k -> bit 3k)."""
+    v = v & np.uint64(0x1FFFFF)
+    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    return v
+
+
+def morton_order(positions: np.ndarray, cell: float) -> np.ndarray:
+    """Permutation that sorts points along the Morton (Z-order) curve of a grid of ``cell`` (m).
+
+    Points close in space are then close in memory at every scale (a cell's 8 children are
+    contiguous), so the bond kernel's reads of both ends stay in cache when the system outgrows
+    it (an x-major order keeps neighbours one whole slab apart). Ties (same cell) keep their
+    order: the permutation is deterministic.
+    """
+    x = np.asarray(positions, dtype=float)
+    if len(x) == 0:
+        return np.zeros(0, np.int64)
+    c = np.floor((x - x.min(axis=0)) / cell).astype(np.int64)
+    c = np.minimum(c, 2**21 - 1).astype(np.uint64)
+    code = _spread_bits(c[:, 0]) | (_spread_bits(c[:, 1]) << np.uint64(1)) | (_spread_bits(c[:, 2]) << np.uint64(2))
+    return np.argsort(code, kind="stable")
+
+
 def _finish(domain: Solid, positions: np.ndarray, radii: np.ndarray, volume: float, bond_gap: float, seed: int,
             info: dict) -> Packing:
     rm = float(np.mean(radii))
+    # memory order along the Morton curve (cells of one mean radius); the bonds, sorted by (i, j), follow it
+    order = morton_order(positions, rm)
+    positions, radii = np.ascontiguousarray(positions[order]), np.ascontiguousarray(radii[order])
     pairs = find_bonds(positions, radii, bond_gap * rm)
     fab = fabric_tensor(positions, pairs)
     return Packing(positions=positions, radii=radii, domain_volume=volume,

@@ -364,3 +364,21 @@ def test_progress_bar_on_stderr_only_when_asked(capsys):
 def test_bad_inputs_are_rejected(kwargs, match):
     with pytest.raises(ValueError, match=match):
         pack(_box(100), cache=False, progress=False, **kwargs)
+
+
+def test_packings_come_in_morton_order():
+    """Particles in Z-order (cells of one mean radius) so the bond kernel reads both bond ends from
+    nearby memory: consecutive particles are close in space, and the (i, j)-sorted bonds join
+    particles close in index (a random order puts them n/3 apart on average)."""
+    from dem_solver.packing import morton_order
+
+    pk = pack(Box(lo=(0, 0, 0), hi=(2e-3, 1e-3, 1e-3)), n_particles=600, seed=4, cache=False, progress=False)
+    assert np.array_equal(morton_order(pk.positions, pk.mean_radius), np.arange(pk.n))  # already sorted
+    step = np.linalg.norm(np.diff(pk.positions, axis=0), axis=1)
+    assert np.median(step) < 3.0 * pk.mean_radius  # mostly next-door neighbours (random: ~ half the box)
+    gap = pk.bond_pairs[:, 1] - pk.bond_pairs[:, 0]
+    assert np.median(gap) < pk.n / 10  # measured 7 of 600 here; a random order gives ~n/3 (177)
+    # the code itself on a tiny grid: the 8 corners of a cube in z-order (x the lowest bit)
+    corners = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in (5, 0, 3, 6, 1, 7, 2, 4)], float)
+    assert np.array_equal(corners[morton_order(corners, 1.0)], [[i & 1, (i >> 1) & 1, (i >> 2) & 1]
+                                                                  for i in range(8)])
