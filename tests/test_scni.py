@@ -225,3 +225,21 @@ def test_reference_eigenvalue_q1_fe():
     extrap = (16**2 * l16 - 12**2 * l12) / (16**2 - 12**2)
     report(f"Q1 FE: {l12:.5f} (12^3), {l16:.5f} (16^3), extrapolated {extrap:.5f}")
     assert abs(extrap - LAMBDA1_REF) < 2e-3
+
+
+def test_matrix_free_operator_equals_assembled(cube5):
+    """ElasticOperator (matrix-free G^T D G) gives K u of stiffness() and of the weighted K."""
+    from cnem_solver.beam3d import weighted_stiffness
+    from common.numerics.scni import ElasticOperator
+
+    tri, _, ni = cube5
+    rng = np.random.default_rng(4)
+    u = rng.standard_normal(3 * tri.n_nodes)
+    alpha = rng.uniform(0.05, 1.0, tri.n_nodes)
+    for a in (0.0, 0.5, 1.0):
+        Ku = stiffness(ni, E, NU, a=a) @ u
+        Kw = weighted_stiffness(ni, E, NU, alpha, a=a) @ u
+        # same sums in another order: round-off relative to |K u|
+        assert np.max(np.abs(ElasticOperator(ni, E, NU, a=a) @ u - Ku)) < 1e-13 * np.max(np.abs(Ku))
+        assert np.max(np.abs(ElasticOperator(ni, E, NU, a=a, alpha=alpha).matvec(u.reshape(-1, 3)).ravel() - Kw)) \
+            < 1e-13 * np.max(np.abs(Kw))

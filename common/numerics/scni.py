@@ -32,6 +32,7 @@ Mater. Sci. 50 (2011) for the median-dual cells of the CNEM.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -201,7 +202,7 @@ def _merge_thin_pieces(tri: Triangulation, Vs: np.ndarray, ratio: float) -> np.n
 
 
 def scni(tri: Triangulation, *, shape: str = "laplace", boundary: str = "sibson",
-         merge_ratio: float = 0.1) -> NodalIntegration:
+         merge_ratio: float = 0.1, timings: dict | None = None) -> NodalIntegration:
     """Assemble the SCNI operators of ``tri``.
 
     Parameters
@@ -218,7 +219,11 @@ def scni(tri: Triangulation, *, shape: str = "laplace", boundary: str = "sibson"
         pieces thinner than ``merge_ratio`` times their node's mean piece volume are merged
         with a neighbouring piece (:func:`_merge_thin_pieces`); 0 keeps every piece. The
         nodal operators (V_L, G) do not depend on it.
+    timings : dict, optional
+        Filled with the wall times (s) of ``shape_functions`` (the evaluation points and their
+        shape functions) and ``operators`` (the sparse gradient operators and sub-cells).
     """
+    t0 = time.perf_counter()
     if shape not in ("laplace", "linear"):
         raise SolverError(f"shape must be 'laplace' or 'linear', got {shape!r}")
     X, tets = tri.x, tri.tets
@@ -231,6 +236,7 @@ def scni(tri: Triangulation, *, shape: str = "laplace", boundary: str = "sibson"
     else:
         Phi = sp.csr_matrix((bary.ravel(), (np.repeat(np.arange(npts), 4), tets[tet].ravel())), shape=(npts, n))
         Phi.eliminate_zeros()
+    t1 = time.perf_counter()
     Vs = np.repeat(tri.volumes / 4.0, 4)
     sub_node = tets.ravel().copy()
     inner = s_minus >= 0
@@ -254,6 +260,9 @@ def scni(tri: Triangulation, *, shape: str = "laplace", boundary: str = "sibson"
     Gg = [(Pg @ g).tocsr() for g in Gs]
     node_g = np.zeros(ng, dtype=np.int64)
     node_g[lab] = sub_node
+    if timings is not None:
+        timings["shape_functions"] = t1 - t0
+        timings["operators"] = time.perf_counter() - t1
     log.debug("SCNI: %d nodes, %d sub-cells (%d pieces), %d evaluation points (%s)",
               n, ng, 4 * nt, npts, shape)
     return NodalIntegration(volumes=V, Gx=G[0], Gy=G[1], Gz=G[2], sub_volumes=Vg, sub_node=node_g,
@@ -313,3 +322,49 @@ def smoothed_gradient(ni: NodalIntegration, u: np.ndarray) -> np.ndarray:
     """
     u = np.asarray(u, dtype=float).reshape(ni.n_nodes, 3)
     return np.stack([g @ u for g in ni.G], axis=2)
+
+
+class ElasticOperator:
+    """Matrix-free K u = (1 - a) sum_L V_L B_L^T D B_L u + a sum_s V_s B_s^T D B_s u (N, u in m).
+
+    The same K as :func:`stiffness` (node-major dofs) without assembling it: per product two
+    sparse products with the stacked gradient operators (G_x; G_y; G_z) of the nodal cells and
+    of the sub-cells, ``(3 cells, n) @ (n, 3)`` for the displacement gradients and its
+    transpose for the forces. It stores only G and G_s (~60 and ~30 nonzeros per cell row)
+    where K holds ~1240 per dof row; ``alpha`` (n,) weights every cell by its node's
+    continuum weight like :func:`cnem_solver.beam3d.weighted_stiffness`.
+    """
+
+    def __init__(self, ni: NodalIntegration, E: float, nu: float, *, a: float = 0.0,
+                 alpha: np.ndarray | None = None):
+        if not a >= 0:
+            raise SolverError(f"stabilisation a must be >= 0, got {a!r}")
+        self.lam, self.mu = lame(E, nu)
+        self.n = ni.n_nodes
+        al = np.ones(self.n) if alpha is None else np.asarray(alpha, dtype=float)
+        self._levels = []
+        for G, w in ((ni.G, (1.0 - a) * ni.volumes * al), (ni.Gs, a * ni.sub_volumes * al[ni.sub_node])):
+            if not np.any(w):
+                continue
+            S = sp.vstack(G, format="csr")
+            self._levels.append((S, S.T.tocsr(), w, G[0].shape[0]))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return 3 * self.n, 3 * self.n
+
+    def matvec(self, u: np.ndarray) -> np.ndarray:
+        """K u for u (3n,) or (n, 3) node-major; returns the same shape, N."""
+        U = np.asarray(u, dtype=float).reshape(self.n, 3)
+        f = np.zeros((self.n, 3))
+        for S, ST, w, nc in self._levels:
+            F = (S @ U).reshape(3, nc, 3)                     # F[i, c, alpha] = du_alpha/dx_i
+            tr = F[0, :, 0] + F[1, :, 1] + F[2, :, 2]
+            sig = self.mu * (F + np.transpose(F, (2, 1, 0)))  # sigma[i, c, alpha], symmetric in (i, alpha)
+            for i in range(3):
+                sig[i, :, i] += self.lam * tr
+            sig *= w[None, :, None]
+            f += ST @ sig.reshape(3 * nc, 3)
+        return f.reshape(np.shape(u))
+
+    __matmul__ = matvec
