@@ -163,3 +163,27 @@ def test_scni_volume_and_patch_test(notched):
         err = np.max(np.abs(u - exact.ravel()))
         report(f"patch test a = {a}: max error {err:.1e} m")
         assert err < 1e-10                 # round-off times cond(K_ii)
+
+
+def test_notched_beam_scene():
+    """The built-in notched-beam scene builds a carved CNEM beam; static tension against the 1D estimate."""
+    from cnem_solver.beam3d import build_beam, notched_box, notched_box_theory
+    from common.errors import SceneError
+    from common.io.scene import load_scene
+
+    scene = load_scene("notched-beam", ["cnem.h=5mm"])
+    beam = build_beam(scene)
+    box = notched_box(scene)
+    assert abs(beam.ni.volumes.sum() / box.volume - 1) < 1e-12
+    u = beam.response(beam.static_displacement())
+    u1d = notched_box_theory(scene)["u_mean"]
+    report(f"notched-beam at h = 5 mm: {beam.n_nodes} nodes, static u = {u:.4e} m, 1D estimate {u1d:.4e} m "
+           f"({u / u1d - 1:+.1%})")
+    # the 1D (uniform stress per section) value misses the notch's stress concentration: the 3D
+    # answer is larger; measured +9.4 % (h = 2.5 mm), +9.3 % (1.67 mm); P1 FE on the same
+    # tetrahedra +6.3 %, +7.3 % (stiff, converging from below)
+    assert 1.03 < u / u1d < 1.15
+    for override, field in ((["model=dem"], "geometry.kind"), (["geometry.notch_depth=9mm"], "geometry.notch_depth"),
+                            (["geometry.notch_x=1mm"], "geometry.notch_x")):
+        with pytest.raises(SceneError, match=field):
+            load_scene("notched-beam", override)

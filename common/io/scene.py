@@ -33,22 +33,34 @@ MODELS = ("coupled", "dem", "cnem")
 WEIGHTS = ("constant", "linear", "cubic")
 FORCE_WEIGHTINGS = ("bond", "particle")
 LOAD_KINDS = ("packet", "step", "transverse", "torque", "velocity", "none")
-GEOMETRIES = ("bar1d", "cylinder")
+GEOMETRIES = ("bar1d", "cylinder", "notched-box")
 PACKET_CLEARANCE = 3.5  # packet centre to bridging zone, in envelope widths: exp(-3.5^2) = 4.8e-6
 
 
 # --------------------------------------------------------------------------- sections
 @dataclass(frozen=True)
 class Geometry:
-    """Body shape. ``bar1d``: a bar along x in [0, length] of circular cross-section."""
+    """Body shape. ``bar1d``: a bar along x in [0, length] of circular cross-section;
+    ``cylinder``: the 3D one. ``notched-box`` (3D, model = cnem): the box [0, length] x
+    [-width/2, width/2] x [-height/2, height/2] with a through-slot (along y) of width
+    ``notch_width`` centred at x = ``notch_x``, ``notch_depth`` deep from the top face
+    (``notch_sides = "top"``) or from both z faces (``"both"``); ``diameter`` is unused."""
 
     kind: str = "bar1d"
     length: float = 0.02  # m
     diameter: float = 0.002  # m
+    width: float = 0.01  # m (notched-box)
+    height: float = 0.01  # m (notched-box)
+    notch_x: float = 0.05  # m (notched-box)
+    notch_width: float = 0.002  # m (notched-box)
+    notch_depth: float = 0.003  # m (notched-box)
+    notch_sides: str = "top"  # notched-box
 
     @property
     def area(self) -> float:
-        """Cross-section area, m^2."""
+        """Cross-section area (un-notched), m^2."""
+        if self.kind == "notched-box":
+            return self.width * self.height
         return math.pi * self.diameter**2 / 4.0
 
 
@@ -260,7 +272,9 @@ _Q = "quantity"
 
 _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "geometry": {"kind": ("choice:" + ",".join(GEOMETRIES), ""), "length": ("length", ">0"),
-                 "diameter": ("length", ">0")},
+                 "diameter": ("length", ">0"), "width": ("length", ">0"), "height": ("length", ">0"),
+                 "notch_x": ("length", ">0"), "notch_width": ("length", ">0"), "notch_depth": ("length", ">0"),
+                 "notch_sides": ("choice:top,both", "")},
     "material": {"E": ("pressure", ">0"), "nu": ("dimensionless", "[0,0.5)"), "rho": ("density", ">0")},
     "dem": {"mean_radius": ("length", ">0"), "dispersion": ("dimensionless", "[0,0.5)"), "seed": ("int", ">=0"),
             "bond_gap": ("dimensionless", "[0,0.5)"), "E_mu": ("pressure", ">0"), "nu_mu": ("dimensionless", "[0,0.5)"),
@@ -443,19 +457,37 @@ def _resolve_auto_coupling(conv: dict) -> None:
     cp["auto"] = auto
 
 
+def _check_notched_box(s: Scene) -> None:
+    """The notched box is a 3D full-CNEM specimen; the notch must leave a ligament and miss the ends."""
+    g = s.geometry
+    if s.dim != 3 or s.model != "cnem":
+        raise SceneError("geometry.kind", g.kind, "cylinder (notched-box needs dim = 3 and model = cnem)")
+    x1, x2 = g.notch_x - g.notch_width / 2, g.notch_x + g.notch_width / 2
+    if not (s.cnem.h <= x1 and x2 <= g.length - s.cnem.h):
+        raise SceneError("geometry.notch_x", g.notch_x, f"a notch [{x1:g}, {x2:g}] m at least cnem.h = "
+                         f"{s.cnem.h:g} m from both ends of [0, {g.length:g}] m")
+    deep = g.height / 2 if g.notch_sides == "both" else g.height
+    if not g.notch_depth < deep - s.cnem.h / 2:
+        raise SceneError("geometry.notch_depth", g.notch_depth, f"< {deep:g} m - h/2 (a ligament must remain)")
+    if s.cnem.h > min(g.width, g.height):
+        raise SceneError("cnem.h", s.cnem.h, f"at most min(width, height) = {min(g.width, g.height):g} m")
+
+
 def _check_consistency(s: Scene) -> None:
     """Cross-field rules (each error names one field)."""
     L = s.geometry.length
     r = 2 * s.dem.mean_radius
     expected_geometry = "bar1d" if s.dim == 1 else "cylinder"
-    if s.geometry.kind != expected_geometry:
+    if s.geometry.kind == "notched-box":
+        _check_notched_box(s)
+    elif s.geometry.kind != expected_geometry:
         raise SceneError("geometry.kind", s.geometry.kind, f"{expected_geometry} for dim = {s.dim}")
     if s.dim == 1 and s.load.kind in ("transverse", "torque"):
         raise SceneError("load.kind", s.load.kind, "packet, step, velocity or none in 1D")
     if s.dim == 3:
         if s.load.kind == "packet":
             raise SceneError("load.kind", s.load.kind, "step, transverse, torque, velocity or none in 3D")
-        if s.dem.mean_radius > s.geometry.diameter / 6:
+        if s.geometry.kind == "cylinder" and s.dem.mean_radius > s.geometry.diameter / 6:
             raise SceneError("dem.mean_radius", s.dem.mean_radius,
                              f"at most diameter/6 = {s.geometry.diameter / 6:g} m (three particles across the radius)")
     if s.model != "cnem" and r > L / 4:
