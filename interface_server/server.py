@@ -53,6 +53,18 @@ def _collect_hellos(tr: Transport, timeout: float) -> dict[str, dict]:
     return hellos
 
 
+def _linger_until_solvers_leave(tr: Transport, timeout: float) -> None:
+    """Keep the session open until both solvers have left (or ``timeout`` s).
+
+    Closing right after the stop messages could drop them in flight, and a
+    solver still finishing its last step would then see the interface's
+    token vanish before its stop arrives and report a death that was not one.
+    """
+    deadline = time.monotonic() + timeout
+    while set(P.SOLVER_ROLES) & tr.alive() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
 def main(args: ParticipantArgs) -> None:
     scene = args.scene
     t_wall = time.perf_counter()
@@ -133,6 +145,7 @@ def main(args: ParticipantArgs) -> None:
             for role in P.SOLVER_ROLES:
                 tr.publish(P.to_solver(role), P.stop("ok"))
             out.close({"status": "ok", "wall_time_s": time.perf_counter() - t_wall, **clock.attrs(n_steps)})
+            _linger_until_solvers_leave(tr, scene.transport.timeout)
         except BaseException as exc:
             reason = f"{type(exc).__name__}: {exc}"
             for role in P.SOLVER_ROLES:
