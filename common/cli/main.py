@@ -29,6 +29,7 @@ from common.errors import BdcoupleError
 log = logging.getLogger("bdcouple")
 
 DEFAULT_SCENE = "paper-beam-reduced"
+BEAM_STUDIES = ("weights3d", "weight-shape", "mediator", "bridge-length", "h_B")  # common/cli/study_beam.py
 _FALLBACK_PARTICIPANTS = {  # used when the distribution's entry points are not installed (source checkout)
     "dem": "dem_solver.participant:main",
     "cnem": "cnem_solver.participant:main",
@@ -98,9 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: RUN/report)")
 
     st = sub.add_parser("study", help="parameter studies over the real processes (tables and figures)")
-    st.add_argument("what", choices=["weights", "packets", "speed-accuracy", "stability"])
+    st.add_argument("what", choices=["weights", "packets", "speed-accuracy", "stability", *BEAM_STUDIES])
     st.add_argument("--scene", default=None, help="speed-accuracy, stability: the beam scene (default validation-tension)")
-    st.add_argument("--radius", default=None, help="speed-accuracy, stability: DEM mean radius, e.g. 0.6mm")
+    st.add_argument("--radius", default=None, help="3D studies: DEM mean radius, e.g. 0.6mm")
     st.add_argument("--duration", default=None, help="speed-accuracy: simulated time of every run, e.g. 150us")
     st.add_argument("--out", type=Path, default=None, help="study folder (default: studies/<what>-<time>)")
     st.add_argument("--progress", action="store_true", help="show each run's progress bar")
@@ -244,7 +245,11 @@ def _cmd_study(a) -> int:
     from common.cli.study import default_study_dir, run_packet_study, run_weights_study
 
     out = a.out if a.out is not None else default_study_dir(a.what)
-    if a.what in ("speed-accuracy", "stability"):
+    if a.what in BEAM_STUDIES:
+        from common.cli.study_beam import run_beam_study
+
+        run_beam_study(a.what, out, radius=a.radius, progress=a.progress)
+    elif a.what in ("speed-accuracy", "stability"):
         from common.cli import study_speed as ss
 
         kw = {"radius": a.radius, "progress": a.progress, **({"scene_name": a.scene} if a.scene else {})}
