@@ -9,11 +9,12 @@ solvers that are still there.
 from __future__ import annotations
 
 import logging
+import math
 import time
 
 import numpy as np
 
-from common.errors import ProtocolError, TransportTimeout
+from common.errors import ProtocolError, SolverError, TransportTimeout
 from common.io.results import ResultFile
 from common.transport import protocol as P
 from common.numerics.timestep import choose_dt, n_steps_for
@@ -30,6 +31,25 @@ def build_coupler(scene, cnem: SideData, dem: SideData, dt: float):
     cp = scene.coupling
     options = {"section": Circle(0.5 * scene.geometry.diameter)} if scene.dim == 3 else {}
     return make_coupler(cnem, dem, scene.bridge, cp.h_B, cp.junction_length, dt, **options)
+
+
+COND_LIMIT = 1e12  # beyond this the per-step solve loses more than 4 of the 16 digits of the multipliers
+
+
+def check_conditioning(cond: float, scene) -> None:
+    """Refuse a singular or hopelessly ill-conditioned A (eq. 76) with the likely cause, before any step."""
+    if math.isfinite(cond) and 1.0 <= cond <= COND_LIMIT:
+        if cond > 1e8:
+            log.warning("Cond(A) = %.3g is high: the multipliers carry ~%d fewer digits", cond, int(math.log10(cond)))
+        return
+    cp = scene.coupling
+    hint = ""
+    if scene.dim == 3 and cp.h_B < 2 * scene.dem.mean_radius:
+        hint = (f"; the mediator (h_B = {cp.h_B:.3g} m) is finer than the particles "
+                f"(2 R = {2 * scene.dem.mean_radius:.3g} m): it asks for more constraints than they can meet")
+    raise SolverError(f"the coupling matrix A is singular to working precision (Cond(A) = {cond:.3g}, "
+                      f"limit {COND_LIMIT:.0e}){hint}; use a coarser mediator (coupling.h_B), a junction "
+                      f"length l > 0 or a larger coupling.eps")
 
 
 def _collect_hellos(tr: Transport, timeout: float) -> dict[str, dict]:
@@ -83,6 +103,7 @@ def main(args: ParticipantArgs) -> None:
             t0 = time.perf_counter()
             coupler = build_coupler(scene, sides["cnem"], sides["dem"], dt)
             setup_s = time.perf_counter() - t0
+            check_conditioning(coupler.cond_A, scene)
             info = {"cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
                     "energy_scale": sum(float(hellos[r].get("energy_scale", 0.0)) for r in P.SOLVER_ROLES)}
             for role in P.SOLVER_ROLES:

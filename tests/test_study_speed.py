@@ -66,7 +66,21 @@ def test_stability_failures_are_reported(tmp_path):
         assert bad.outcome.startswith("exit 4") and "blow-up detected" in bad.message, bad  # launcher: 4 = a process failed
     refused = by[("coupled", "coupling.eps", "0")]
     assert refused.outcome.startswith("exit 2") and "eps" in refused.message
+    too_fine = next(r for r in rows if r.parameter.startswith("mediator finer than the particles"))
+    assert too_fine.outcome.startswith("exit 4 (interface)") and "singular" in too_fine.message
     cutoff = next(r for r in rows if r.parameter == "packet above the CNEM cutoff")
     assert cutoff.outcome == "ok"
     assert float(cutoff.detail.split("reflected ")[1].split(" %")[0]) > 99.0  # above the cutoff nothing enters the bar
     assert (tmp_path / "st" / "table.md").exists()
+
+
+def test_singular_coupling_matrix_is_refused_with_its_cause():
+    from common.errors import SolverError
+    from common.io.scene import load_scene
+    from interface_server.server import check_conditioning
+
+    scene = load_scene("paper-beam-reduced", ["dem.mean_radius=0.2mm", "coupling.h_B=0.2mm"])
+    check_conditioning(2.2e3, scene)  # a usual value passes
+    for cond in (-4.1e15, float("nan"), 1e13):  # what the eigen-estimate gives for a singular A
+        with pytest.raises(SolverError, match="finer than the particles"):
+            check_conditioning(cond, scene)

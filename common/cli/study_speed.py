@@ -114,6 +114,11 @@ def _outcome(code: int, run_dir: Path) -> tuple[str, str]:
     msgs = [f"{r}: {run[r]['attrs'].get('error')}" for r in run.get("roles", [])
             if run[r]["attrs"].get("status") == "error" and run[r]["attrs"].get("error")]
     first = next((m for m in msgs if failed and m.startswith(failed)), msgs[0] if msgs else "")
+    if not first and failed:  # failed before its results file existed (set-up): its log names the cause
+        log_path = run_dir / "logs" / f"{failed}.log"
+        lines = log_path.read_text(errors="replace").splitlines() if log_path.exists() else []
+        errors = [ln.split("bdcouple: ", 1)[-1] for ln in lines if " ERROR " in ln]
+        first = f"{failed}: {errors[-1]}" if errors else ""
     return f"exit {code}" + (f" ({failed})" if failed else ""), first
 
 
@@ -333,6 +338,10 @@ def run_stability(out_dir: Path, scene_name: str = STABILITY_SCENE, radius: str 
         ov = base + short + ["model=coupled", f"coupling.h_B={fine!r}", f"coupling.l={l_val}"]
         rows.append(_coupled_row(scene_name, ov, f"{name}, fine mediator h_B = 2 R", f"{fine * 1e3:g} mm",
                                  out_dir / f"l-{l_val}", progress))
+    # a mediator finer than the particles: A singular, refused by the interface before any step
+    ov = base + short + ["model=coupled", f"coupling.h_B={fine / 4!r}"]
+    rows.append(_coupled_row(scene_name, ov, "mediator finer than the particles h_B = R / 2", f"{fine / 4 * 1e3:g} mm",
+                             out_dir / "hB-too-fine", progress))
     # above the CNEM cutoff (1D packet, k h_C = 4 > pi)
     rows.append(_cutoff_row(out_dir / "cutoff", progress))
     (out_dir / "results.json").write_text(json.dumps([asdict(r) for r in rows], indent=2))
