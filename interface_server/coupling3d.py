@@ -82,7 +82,7 @@ from cnem_solver.nodes import box_nodes, cylinder_nodes
 from common.errors import ProtocolError, SolverError
 from common.numerics.nn3d import KIND_INTERIOR, Triangulation, laplace_shape_functions
 from common.numerics.scni import _integration_points
-from interface_server.coupling import Coupler, SideData, condition_number
+from interface_server.coupling import Coupler, SideData
 
 log = logging.getLogger(__name__)
 
@@ -553,8 +553,9 @@ class Coupler3D:
                 from None
 
     def condition(self, l: float) -> float:
-        """Cond(A) (paper eq. 77) for junction length ``l`` (m) on this mediator and quadrature."""
-        return condition_number(self._A(l, self.block_diagonal))
+        """Cond(A) (paper eq. 77) for junction length ``l`` (m) on this mediator and quadrature
+        (:func:`sparse_condition`; inf when A is singular)."""
+        return sparse_condition(self._A(l, self.block_diagonal))
 
     @property
     def n_mediator(self) -> int:
@@ -601,6 +602,32 @@ class Coupler3D:
         return {"g_cnem": g_c, "g_dem": g_d, "lambda": lam,
                 "residual_before": float(np.max(np.abs(r / self.volumes[:, None]))),
                 "residual": float(np.max(np.abs(after)))}
+
+
+def sparse_condition(A: sp.spmatrix, *, rtol: float = 1e-10) -> float:
+    """Cond(A) = lambda_max / lambda_min of a symmetric positive semi-definite sparse A (paper eq. 77)
+    from its two extreme eigenvalues: Lanczos for the largest, shift-invert at 0 (a sparse LU) for
+    the smallest. Returns inf when A is singular to working precision (LU breakdown, or lambda_min
+    <= 1e-14 lambda_max: e.g. more mediator nodes than the two sides' bridge dofs can constrain).
+    Matrices below 64 rows use the dense eigenvalues (Lanczos needs k < n)."""
+    A = sp.csc_matrix(A)
+    scale = abs(A).max()
+    if not scale > 0:
+        return math.inf
+    A = A / scale                             # ARPACK's tolerances are for O(1) entries
+    n = A.shape[0]
+    if n < 64:
+        ev = np.linalg.eigvalsh(A.toarray())
+        lmax, lmin = float(ev[-1]), float(ev[0])
+    else:
+        lmax = float(spla.eigsh(A, k=1, which="LA", tol=rtol, return_eigenvectors=False)[0])
+        try:
+            lmin = float(spla.eigsh(A, k=1, sigma=0.0, which="LM", tol=rtol, return_eigenvectors=False)[0])
+        except (RuntimeError, spla.ArpackError, ValueError):   # exactly singular: the LU breaks down
+            return math.inf
+    if not lmax > 0 or lmin <= 1e-14 * lmax:
+        return math.inf
+    return lmax / lmin
 
 
 def cond_vs_l(coupler: Coupler3D, ls: np.ndarray | None = None, *, refine: bool = True) -> CondCurve:

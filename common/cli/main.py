@@ -99,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: RUN/report)")
 
     st = sub.add_parser("study", help="parameter studies over the real processes (tables and figures)")
-    st.add_argument("what", choices=["weights", "packets", "speed-accuracy", "stability", *BEAM_STUDIES])
+    st.add_argument("what", choices=["weights", "packets", "speed-accuracy", "stability", *BEAM_STUDIES,
+                                     "cond-l", "cond-eps"])
     st.add_argument("--scene", default=None, help="speed-accuracy, stability: the beam scene (default validation-tension)")
     st.add_argument("--radius", default=None, help="3D studies: DEM mean radius, e.g. 0.6mm")
     st.add_argument("--duration", default=None, help="speed-accuracy: simulated time of every run, e.g. 150us")
@@ -245,7 +246,12 @@ def _cmd_study(a) -> int:
     from common.cli.study import default_study_dir, run_packet_study, run_weights_study
 
     out = a.out if a.out is not None else default_study_dir(a.what)
-    if a.what in BEAM_STUDIES:
+    if a.what in ("cond-l", "cond-eps"):
+        from common.cli import study3d
+
+        run = study3d.run_cond_l_study if a.what == "cond-l" else study3d.run_cond_eps_study
+        run(out, radius=a.radius or study3d.DEFAULT_RADIUS)
+    elif a.what in BEAM_STUDIES:
         from common.cli.study_beam import run_beam_study
 
         run_beam_study(a.what, out, radius=a.radius, progress=a.progress)
