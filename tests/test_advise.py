@@ -124,3 +124,14 @@ def test_advise_check_runs_and_recommends():
     if ck["first"]["sign"] != 0:
         assert "second" in ck and (ck["adjusted_h_B"] > ck["h_B"]) == (ck["first"]["sign"] < 0)
     assert "check:" in adv.text()
+
+
+def test_dem_lead_extends_the_dem_only():
+    s = load_scene("validation-tension", ["model=coupled", "regions.dem_lead=3mm"])
+    assert s.dem_extent == pytest.approx((77e-3, 100e-3)) and s.bridge == pytest.approx((80e-3, 90e-3))
+    assert s.cnem_extent == pytest.approx((0.0, 90e-3))
+    assert load_scene("validation-tension", ["model=dem", "regions.dem_lead=3mm"]).dem_extent == (0.0, 0.1)
+    with pytest.raises(SceneError, match=r"regions\.dem_lead.*below dem_start"):
+        load_scene("validation-tension", ["model=coupled", "regions.dem_lead=80mm"])
+    values, lines, warns = explain_rules(load_scene("validation-tension", ["model=coupled"]))
+    assert values["dem_lead"] == pytest.approx(3e-3) and any("dem_lead" in w for w in warns)

@@ -2,6 +2,7 @@
 
 The rules (:mod:`common.numerics.coupling_rules`) fix l = h_B, cubic weights, eps = 0.05, the
 narrowest L_B holding enough CNEM nodes and particles, and a mediator spacing h_D <= h_B <= h_C.
+It also recommends ``regions.dem_lead`` = 3 mean radii (the DEM packed from before the zone).
 The advisor resolves the scene (``"auto"`` values by those rules), builds both engines and the
 coupler exactly as a run does, and prints each value with its reason and the real counts: CNEM
 nodes, particles and mediator nodes in the zone, the part of the zone the particle hull leaves
@@ -30,8 +31,8 @@ import numpy as np
 from common.errors import BdcoupleError, SceneError
 from common.io.scene import Scene, load_scene
 from common.numerics.beam_theory import response_along_load, scene_theory
-from common.numerics.coupling_rules import (RECOMMENDED_EPS, RECOMMENDED_WEIGHT, bridging_width,
-                                             mediator_spacing)
+from common.numerics.coupling_rules import (DEM_LEAD_RADII, RECOMMENDED_EPS, RECOMMENDED_WEIGHT,
+                                             bridging_width, mediator_spacing)
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +98,14 @@ def explain_rules(scene: Scene) -> tuple[dict, list[str], list[str]]:
                      f"smoothly than cubic (paper 4.2.2)")
     if cp.eps < RECOMMENDED_EPS:
         warns.append(f"eps = {cp.eps:g} < 0.05 raises Cond(A) without changing the response (paper Table 6)")
-    values = {"h_B": cp.h_B, "L_B": cp.L_B, "l": l, "weight": cp.weight, "eps": cp.eps}
+    lead, lead_rule = scene.regions.dem_lead, DEM_LEAD_RADII * h_D
+    lines.append(f"regions.dem_lead = {_mm(lead)}: " + (
+        "given" if lead > 0 else f"none; {DEM_LEAD_RADII:g} mean radii ({_mm(lead_rule)}) recommended: the particles "
+                                 f"at the zone face are then interior ones, not the packing's end layer"))
+    if lead < 0.5 * lead_rule:
+        warns.append(f"regions.dem_lead = {_mm(lead)}: the DEM's end layer lies in the zone; set it to {_mm(lead_rule)}")
+    values = {"h_B": cp.h_B, "L_B": cp.L_B, "l": l, "weight": cp.weight, "eps": cp.eps,
+              "dem_lead": lead if lead > 0 else lead_rule}
     return values, lines, warns
 
 
@@ -160,6 +168,7 @@ def advise(name: str, overrides: list[str] | None = None, *, check: bool = False
         adv.lines.append(f"  warning: {w}")
     sets = [f"--set coupling.{k}=\"{v * 1e3:.4g} mm\"" for k, v in
             (("L_B", values["L_B"]), ("h_B", adv.check["recommended_h_B"] if adv.check else values["h_B"]))]
+    sets.append(f"--set regions.dem_lead=\"{values['dem_lead'] * 1e3:.4g} mm\"")
     adv.lines.append("  scene lines: " + " ".join(sets) + " --set coupling.l=auto --set coupling.weight=cubic "
                      "--set coupling.eps=0.05")
     return adv

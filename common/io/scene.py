@@ -113,10 +113,16 @@ class CNEM:
 
 @dataclass(frozen=True)
 class Regions:
-    """Model extents along x. The DEM occupies [dem_start, length], the CNEM
-    [0, dem_start + L_B]; the bridging zone is [dem_start, dem_start + L_B]."""
+    """Model extents along x. The DEM occupies [dem_start - dem_lead, length], the CNEM
+    [0, dem_start + L_B]; the bridging zone is [dem_start, dem_start + L_B].
+
+    ``dem_lead`` (coupled): the DEM packing starts that far before the zone, so that particle
+    centres reach the zone's face x = dem_start (a packing's centres stop ~R inside its own end
+    face, and the coupler shrinks the zone to the particles' hull); the particles in the lead
+    carry the weight eps and are not constrained."""
 
     dem_start: float = 0.01  # m
+    dem_lead: float = 0.0  # m
 
 
 @dataclass(frozen=True)
@@ -251,7 +257,9 @@ class Scene:
         """[x0, x1] of the DEM, or None when the model has no DEM."""
         if self.model == "cnem":
             return None
-        return (0.0 if self.model == "dem" else self.regions.dem_start, self.geometry.length)
+        if self.model == "dem":
+            return (0.0, self.geometry.length)
+        return (self.regions.dem_start - self.regions.dem_lead, self.geometry.length)
 
     @property
     def cnem_extent(self) -> tuple[float, float] | None:
@@ -281,7 +289,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
             "r_mu": ("dimensionless", "(0,2)")},
     "cnem": {"h": ("length", ">0"), "stabilisation": ("dimensionless", "[0,1]"),
              "mass": ("choice:inertia,lumped", "")},
-    "regions": {"dem_start": ("length", ">=0")},
+    "regions": {"dem_start": ("length", ">=0"), "dem_lead": ("length", ">=0")},
     "coupling": {"weight": ("choice:" + ",".join(WEIGHTS), ""), "alpha": ("dimensionless", "(0,1)"),
                  "eps": ("dimensionless", "(0,0.5)"), "l": ("length|auto", ">=0"), "h_B": ("length|auto", ">0"),
                  "L_B": ("length|auto", ">0"), "force_weighting": ("choice:" + ",".join(FORCE_WEIGHTINGS), "")},
@@ -508,6 +516,8 @@ def _check_consistency(s: Scene) -> None:
                              f">= 2 max(particle spacing, h_C) = {2 * max(r, s.cnem.h):g} m so both models have dofs in it")
         if s.coupling.h_B > s.coupling.L_B / 2:
             raise SceneError("coupling.h_B", hb, f"<= L_B/2 = {s.coupling.L_B / 2:g} m (two mediator cells at least)")
+        if s.regions.dem_lead >= b0:
+            raise SceneError("regions.dem_lead", s.regions.dem_lead, f"below dem_start = {b0:g} m")
         if b0 - 0 < 2 * s.cnem.h:
             raise SceneError("regions.dem_start", b0, f">= 2 h_C = {2 * s.cnem.h:g} m (a pure CNEM part)")
         if L - b1 < 2 * r:

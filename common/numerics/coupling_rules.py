@@ -18,6 +18,9 @@ anchored on the paper's own numbers:
   h_C = 5 h_D, L_B = 2 mm -> 2.2 h_D (paper: 2 h_D, Fig. 38); h_C = 10 h_D, L_B = 2 mm -> 3.2
   h_D (paper: 3 h_D, Fig. 39); h_C = 10 h_D, L_B = 6 mm -> 9.5 h_D (paper: 9 h_D, Fig. 40).
 * ``l``: h_B (paper section 4.2.1; Table 5: l_opt = 230 um for h_B = 320 um).
+* ``regions.dem_lead`` (not in the paper): ``DEM_LEAD_RADII`` = 3 mean radii, so that the
+  particles at the zone's face x = dem_start are interior ones rather than the packing's end
+  layer (validation tension beam, R = 1 mm: coupled mean error +2.1 % -> +0.8 %).
 
 :func:`resolve` is what the scene loader calls for ``"auto"`` values; ``bdcouple advise``
 explains the result with the real counts and Cond(A), and can adjust h_B by a test run.
@@ -30,6 +33,7 @@ from dataclasses import dataclass
 LB_CNEM_SPACINGS = 2.5
 LB_PARTICLE_DIAMETERS = 5.0
 LB_REF_OVER_HC = 2.0e-3 / 0.47e-3     # the paper beam's narrowest zone (2 mm) over its h_C (0.47 mm)
+DEM_LEAD_RADII = 3.0                  # regions.dem_lead: the DEM packed this many mean radii before the zone
 RECOMMENDED_WEIGHT = "cubic"
 RECOMMENDED_EPS = 0.05
 
