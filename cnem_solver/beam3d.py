@@ -9,6 +9,10 @@ and integrated by SCNI with Laplace shape functions (:func:`common.numerics.scni
         exact polar moment of inertia (:func:`inertia_matched_mass`),
 
 ``a`` the sub-cell stabilisation (:data:`DEFAULT_STABILISATION`; PHYSICS.md section 2).
+A ``notched-box`` scene (full CNEM only) takes the nodes of :func:`cnem_solver.nodes.notched_box_nodes`
+and the tetrahedralisation carved out of their Delaunay one (:func:`common.numerics.nn3d.carve`,
+checked for conformity), with the plain lumped mass; its blow-up scale uses
+:func:`notched_box_theory`.
 The ``left`` clamp fixes every dof of the nodes within h/2 of x = 0 (the end-face
 layer: this also restrains the lateral contraction there), ``right`` those within h/2
 of x = L. The equations of motion M a = -K u + f_ext(t) are stepped by the same split

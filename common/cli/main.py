@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     vf.add_argument("--tests", type=Path, default=None, help="the tests folder (default: ./tests)")
 
     b = sub.add_parser("bench", help="benchmarks (ratios measured in one run)")
-    b.add_argument("what", help="transport, or a solver benchmark registered under bdcouple.benchmarks (dem)")
+    b.add_argument("what", help="transport, or a solver benchmark registered under bdcouple.benchmarks (dem, cnem)")
     b.add_argument("--steps", type=int, default=None)
     b.add_argument("--sizes", default=None, help="comma-separated problem sizes (solver benchmarks)")
     b.add_argument("--json", action="store_true")
