@@ -13,9 +13,10 @@ truncated packing stays >= 8 R beyond them. Cond(A) does not depend on dt (a com
 
 * cond-l: Cond(A) against l for a coarse (h_B = 320 um, the paper's) and a fine mediator, L_B in
   {2, 4, 6} mm, l_opt marked, next to paper Table 5. The paper's fine mediator (32 um) is below
-  its particle radius; ours is ``fine_factor`` h_D (default 2): A is singular as soon as the
-  mediator has more nodes than the bridge dofs can constrain (rank A <= n_C + n_D), which
-  h_B = h_D already exceeds by ~5 times.
+  its particle radius; ours is ``fine_factor`` h_D (default 3: 150 um at R = 50 um, ~2000
+  mediator nodes for L_B = 2 mm, ~2 min a curve on 2 cores; 2 h_D, ~4700 nodes, takes over 10
+  min a curve). A is singular as soon as the mediator has more nodes than the bridge dofs can
+  constrain (rank A <= n_C + n_D), which h_B = h_D exceeds ~5 times on this beam.
 * cond-eps: Cond(A(l_opt)) for eps in {0.05, 0.005, 0.0005}, fine mediator, L_B = 2 mm, next to
   paper Table 6.
 """
@@ -40,7 +41,7 @@ H_COARSE = 320e-6
 L_BS = (2e-3, 4e-3, 6e-3)
 EPSS = (0.05, 0.005, 0.0005)
 DEFAULT_RADIUS = "0.05mm"
-FINE_FACTOR = 2.0
+FINE_FACTOR = 3.0
 
 
 def l_grid(h_B: float, n: int = 19, lo: float = 1e-3, hi: float = 10.0) -> np.ndarray:
