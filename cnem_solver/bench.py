@@ -85,7 +85,7 @@ def _measure_one(n: int, steps: int, assemble: bool) -> dict:
     row = {"nodes": tri.n_nodes, "h_mm": 1e3 * h, "tets": len(tri.tets), "points": ni.n_points,
            "tri_s": t_tri, "shape_s": tim["shape_functions"], "ops_s": tim["operators"],
            "step_mf_ms": 1e3 * _time_steps(op.matvec, m, 3 * tri.n_nodes, steps),
-           "mf_nnz": int(sum(S.nnz for S, *_ in op._levels))}
+           "mf_nnz": op.nnz}
     rss_ops = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     row["peak_rss_mf_MiB"] = rss_ops / 1024.0
     if assemble:

@@ -228,7 +228,8 @@ def test_reference_eigenvalue_q1_fe():
 
 
 def test_matrix_free_operator_equals_assembled(cube5):
-    """ElasticOperator (matrix-free G^T D G) gives K u of stiffness() and of the weighted K."""
+    """ElasticOperator (matrix-free G^T D G; numba kernel and its scipy reference) gives K u of
+    stiffness() and of the weighted K."""
     from cnem_solver.beam3d import weighted_stiffness
     from common.numerics.scni import ElasticOperator
 
@@ -240,6 +241,8 @@ def test_matrix_free_operator_equals_assembled(cube5):
         Ku = stiffness(ni, E, NU, a=a) @ u
         Kw = weighted_stiffness(ni, E, NU, alpha, a=a) @ u
         # same sums in another order: round-off relative to |K u|
-        assert np.max(np.abs(ElasticOperator(ni, E, NU, a=a) @ u - Ku)) < 1e-13 * np.max(np.abs(Ku))
-        assert np.max(np.abs(ElasticOperator(ni, E, NU, a=a, alpha=alpha).matvec(u.reshape(-1, 3)).ravel() - Kw)) \
-            < 1e-13 * np.max(np.abs(Kw))
+        for kernel in ("numba", "scipy"):
+            op = ElasticOperator(ni, E, NU, a=a, kernel=kernel)
+            assert np.max(np.abs(op @ u - Ku)) < 1e-13 * np.max(np.abs(Ku))
+            opw = ElasticOperator(ni, E, NU, a=a, alpha=alpha, kernel=kernel)
+            assert np.max(np.abs(opw.matvec(u.reshape(-1, 3)).ravel() - Kw)) < 1e-13 * np.max(np.abs(Kw))

@@ -35,6 +35,7 @@ import logging
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 
@@ -327,27 +328,41 @@ def smoothed_gradient(ni: NodalIntegration, u: np.ndarray) -> np.ndarray:
 class ElasticOperator:
     """Matrix-free K u = (1 - a) sum_L V_L B_L^T D B_L u + a sum_s V_s B_s^T D B_s u (N, u in m).
 
-    The same K as :func:`stiffness` (node-major dofs) without assembling it: per product two
-    sparse products with the stacked gradient operators (G_x; G_y; G_z) of the nodal cells and
-    of the sub-cells, ``(3 cells, n) @ (n, 3)`` for the displacement gradients and its
-    transpose for the forces. It stores only G and G_s (~60 and ~30 nonzeros per cell row)
-    where K holds ~1240 per dof row; ``alpha`` (n,) weights every cell by its node's
-    continuum weight like :func:`cnem_solver.beam3d.weighted_stiffness`.
+    The same K as :func:`stiffness` (node-major dofs) without assembling it: per cell c its
+    displacement gradient from the gradient rows (G_x, G_y, G_z)[c] (one sparsity pattern),
+    the stress, and the forces scattered back with the same rows. It stores only G and G_s
+    where K holds ~300-1240 nonzeros per dof row; ``alpha`` (n,) weights every cell by its
+    node's continuum weight like :func:`cnem_solver.beam3d.weighted_stiffness`.
+    ``kernel="numba"`` (default) runs one serial pass per level (:func:`_gtdg_kernel`);
+    ``"scipy"`` is the reference: sparse products with the stacked (G_x; G_y; G_z).
     """
 
     def __init__(self, ni: NodalIntegration, E: float, nu: float, *, a: float = 0.0,
-                 alpha: np.ndarray | None = None):
+                 alpha: np.ndarray | None = None, kernel: str = "numba"):
         if not a >= 0:
             raise SolverError(f"stabilisation a must be >= 0, got {a!r}")
+        if kernel not in ("numba", "scipy"):
+            raise SolverError(f"kernel must be 'numba' or 'scipy', got {kernel!r}")
         self.lam, self.mu = lame(E, nu)
         self.n = ni.n_nodes
+        self.kernel = kernel
         al = np.ones(self.n) if alpha is None else np.asarray(alpha, dtype=float)
         self._levels = []
         for G, w in ((ni.G, (1.0 - a) * ni.volumes * al), (ni.Gs, a * ni.sub_volumes * al[ni.sub_node])):
             if not np.any(w):
                 continue
-            S = sp.vstack(G, format="csr")
-            self._levels.append((S, S.T.tocsr(), w, G[0].shape[0]))
+            if kernel == "scipy":
+                S = sp.vstack(G, format="csr")
+                self._levels.append((S, S.T.tocsr(), w, G[0].shape[0]))
+            else:
+                self._levels.append(_common_pattern(G) + (np.ascontiguousarray(w),))
+
+    @property
+    def nnz(self) -> int:
+        """Stored nonzeros (all levels and components)."""
+        if self.kernel == "scipy":
+            return int(sum(lv[0].nnz for lv in self._levels))
+        return int(sum(3 * lv[1].size for lv in self._levels))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -355,8 +370,12 @@ class ElasticOperator:
 
     def matvec(self, u: np.ndarray) -> np.ndarray:
         """K u for u (3n,) or (n, 3) node-major; returns the same shape, N."""
-        U = np.asarray(u, dtype=float).reshape(self.n, 3)
+        U = np.ascontiguousarray(np.asarray(u, dtype=float).reshape(self.n, 3))
         f = np.zeros((self.n, 3))
+        if self.kernel == "numba":
+            for indptr, indices, g, w in self._levels:
+                _gtdg_kernel(indptr, indices, g, w, self.lam, self.mu, U, f)
+            return f.reshape(np.shape(u))
         for S, ST, w, nc in self._levels:
             F = (S @ U).reshape(3, nc, 3)                     # F[i, c, alpha] = du_alpha/dx_i
             tr = F[0, :, 0] + F[1, :, 1] + F[2, :, 2]
@@ -368,3 +387,58 @@ class ElasticOperator:
         return f.reshape(np.shape(u))
 
     __matmul__ = matvec
+
+
+def _common_pattern(G: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(indptr, indices, g (nnz, 3)): G_x, G_y, G_z on the union of their sparsity patterns."""
+    Gc = [g.tocsr() for g in G]
+    for g in Gc:
+        g.sum_duplicates()
+    P = (abs(Gc[0]) + abs(Gc[1]) + abs(Gc[2])).tocsr()
+    P.sum_duplicates()
+    P.sort_indices()
+    n = P.shape[1]
+    rows_p = np.repeat(np.arange(P.shape[0], dtype=np.int64), np.diff(P.indptr))
+    lin_p = rows_p * n + P.indices
+    vals = np.zeros((P.nnz, 3))
+    for a, g in enumerate(Gc):
+        g.sort_indices()
+        rows = np.repeat(np.arange(g.shape[0], dtype=np.int64), np.diff(g.indptr))
+        vals[np.searchsorted(lin_p, rows * n + g.indices), a] = g.data
+    return P.indptr.astype(np.int64), P.indices.astype(np.int64), vals
+
+
+@numba.njit(cache=True, nogil=True)
+def _gtdg_kernel(indptr, indices, g, w, lam, mu, U, f):
+    """f += sum_c w_c B_c^T D B_c U for the cells c = rows of the gradient pattern (serial)."""
+    for c in range(indptr.shape[0] - 1):
+        if w[c] == 0.0:
+            continue
+        F00 = F01 = F02 = F10 = F11 = F12 = F20 = F21 = F22 = 0.0   # F_i,alpha = du_alpha/dx_i
+        for k in range(indptr[c], indptr[c + 1]):
+            j = indices[k]
+            gx, gy, gz = g[k, 0], g[k, 1], g[k, 2]
+            u0, u1, u2 = U[j, 0], U[j, 1], U[j, 2]
+            F00 += gx * u0
+            F01 += gx * u1
+            F02 += gx * u2
+            F10 += gy * u0
+            F11 += gy * u1
+            F12 += gy * u2
+            F20 += gz * u0
+            F21 += gz * u1
+            F22 += gz * u2
+        wc = w[c]
+        tr = lam * (F00 + F11 + F22)
+        s00 = wc * (2.0 * mu * F00 + tr)
+        s11 = wc * (2.0 * mu * F11 + tr)
+        s22 = wc * (2.0 * mu * F22 + tr)
+        s01 = wc * mu * (F01 + F10)
+        s02 = wc * mu * (F02 + F20)
+        s12 = wc * mu * (F12 + F21)
+        for k in range(indptr[c], indptr[c + 1]):
+            j = indices[k]
+            gx, gy, gz = g[k, 0], g[k, 1], g[k, 2]
+            f[j, 0] += gx * s00 + gy * s01 + gz * s02
+            f[j, 1] += gx * s01 + gy * s11 + gz * s12
+            f[j, 2] += gx * s02 + gy * s12 + gz * s22
