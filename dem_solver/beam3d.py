@@ -1,7 +1,8 @@
 """The 3D DEM beam as a participant engine: packed spheres, beam bonds, loads and probes.
 
 A cylinder along x in [0, L] is packed by the cooker, near-touching pairs are
-bonded, the particle density is chosen so that the total mass is
+bonded (the bonds of the lateral wall layer stiffened by
+:func:`dem_solver.packing.surface_bond_factor`, as in the calibration), the particle density is chosen so that the total mass is
 rho_macro * V (paper: the packing is ~63 % compact). The ``left`` end clamps
 the particles within one mean diameter of x = 0; loads are spread over the
 particles within one mean diameter of x = L, ramped over ``load.rise_time``:
@@ -203,7 +204,7 @@ class Beam3D:
 def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     """Pack, bond and load the scene's cylinder."""
     from dem_solver.geometry import Cylinder
-    from dem_solver.packing import pack
+    from dem_solver.packing import pack, surface_bond_factor
 
     g, mat, dem = scene.geometry, scene.material, scene.dem
     L, D = g.length, g.diameter
@@ -221,7 +222,10 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     volume = math.pi * D**2 / 4 * (x_hi - x_lo)
     density = mat.rho * volume / float(np.sum(4.0 / 3.0 * math.pi * radius**3))
     state = ParticleState.from_spheres(x, radius, density)
-    bonds = BondSet.from_positions(x, radius, pairs, dem.E_mu, dem.r_mu, dem.nu_mu)
+    # the wall layer's bonds (lateral surface) stiffened as in the calibration boxes (packing.surface_bond_factor)
+    lateral = 0.5 * D - np.hypot(x[:, 1], x[:, 2])
+    e_mu = dem.E_mu * surface_bond_factor(lateral, pairs, float(np.mean(radius)))
+    bonds = BondSet.from_positions(x, radius, pairs, e_mu, dem.r_mu, dem.nu_mu)
     layer = 2.0 * dem.mean_radius
     tol = 1e-9 * L
     clamped = np.zeros(state.n, bool)

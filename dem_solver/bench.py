@@ -38,7 +38,7 @@ def _measure_one(n: int, steps: int) -> dict:
     pk = _cylinder_packing(n)
     x, rad = pk.positions, pk.radii
     state = ParticleState.from_spheres(x, rad, 2200.0 / 0.63)
-    bonds = BondSet.from_positions(x, rad, pk.bond_pairs, 247.2e9, 0.6987, 0.3)
+    bonds = BondSet.from_positions(x, rad, pk.bond_pairs, 232.5e9, 0.6994, 0.3)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     out = {"particles": state.n, "bonds": bonds.m}
     for label, parallel in (("serial", False), ("parallel", True)):

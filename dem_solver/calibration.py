@@ -31,6 +31,13 @@ The virtual tension test
   of the particle nearest the centre and ``u_z`` of the particle nearest a
   point a/4 from it along y: a statically determinate support, whose
   reactions vanish (to round-off) because the grip reactions are axial.
+* **Surface correction**: the bonds with an end in the wall layer of the four
+  lateral faces (centres closer than ``SURFACE_LAYER`` mean radii) get
+  ``SURFACE_BOND_FACTOR`` E_mu (:func:`dem_solver.packing.surface_bond_factor`),
+  exactly as the beams' lateral surface does (:mod:`dem_solver.beam3d`): the
+  fit then describes the bulk and a surface layer that carries its share, so
+  the moduli apply to tension, bending and torsion alike (without it the box's
+  soft wall layer was folded into E_mu, right for tension only).
 * **Solve**: small-strain linear elasticity with the linearised bond stiffness
   (:func:`dem_solver.bonds.assemble_stiffness`, dofs ``[ux, uy, uz, phix,
   phiy, phiz]`` per particle): partition into prescribed (c) and free (f)
@@ -73,6 +80,10 @@ targets E = 72.5 GPa, nu = 0.17; times with the packings cached - packing
     3000       1        230.4       0.7265  -1.0 ... -2.7 % (seeds 1-5)  -0.003 ... -0.010  7 s
     10^4       1        242.2       0.7018  -0.5 ... -2.3 % (seeds 1-6)  -0.004 ... -0.000  36 s
     10^4       3        247.2       0.6987  -0.6 ... -1.5 % (seeds 3-6)  -0.003 ... +0.001  101 s
+
+With the surface correction (calibration-2, the lines above are without it):
+10^4 particles, 3 samples: E_mu = 232.5 GPa, r_mu = 0.6994; fresh sample (seed 3):
+E -0.46 %, nu +0.001 (the box's stiffened wall layer carries 6 % of E_mu).
 
 nu(r_mu) at 10^4: 0.356 (r_mu 0.2), 0.170 (0.70), 0.147 (0.77), -0.065 (1.5).
 The gauge virial and F/A agree within 0.3 %; a fresh-sample test at 10^4
@@ -118,7 +129,7 @@ from dem_solver.state import BondSet
 log = logging.getLogger(__name__)
 
 #: bump when the test or the fit changes: it is part of the cache key
-CODE_VERSION = "calibration-1"
+CODE_VERSION = "calibration-2"   # 2: the wall layer's surface correction (packing.surface_bond_factor)
 
 SIDE = 1e-2                 # specimen cross-section side a, m (the response is scale-free)
 ASPECT = 2.0                # specimen length / side
@@ -420,6 +431,8 @@ class TensionSpecimen:
                              f"{self.size[0] / Rm:.1f} mean radii (need > {2 * g / Rm + 4:.0f})")
         self.gauge = (x[:, 0] >= self.gauge_bounds[0]) & (x[:, 0] <= self.gauge_bounds[1])
         lat = np.minimum.reduce([x[:, 1] - lo[1], hi[1] - x[:, 1], x[:, 2] - lo[2], hi[2] - x[:, 2]])
+        # the lateral faces' wall layer gets the beams' surface correction (the grips' faces do not)
+        self.bond_factor = _packing.surface_bond_factor(lat, self.pairs, Rm)
         self.fit = self.gauge & (lat > LATERAL_MARGIN * Rm)
         if np.count_nonzero(self.fit) < 20:
             raise ValueError(f"too few interior gauge particles ({np.count_nonzero(self.fit)}) for the strain fit")
@@ -458,7 +471,7 @@ class TensionSpecimen:
 
     def bonds(self, E_mu: float, r_mu: float, nu_mu: float) -> BondSet:
         """The bonds of the specimen with these parameters (stress-free in the packed configuration)."""
-        return BondSet.from_positions(self.x, self.radius, self.pairs, E_mu, r_mu, nu_mu)
+        return BondSet.from_positions(self.x, self.radius, self.pairs, E_mu * self.bond_factor, r_mu, nu_mu)
 
     # -------------------------------------------------------------- solve
     def _system(self, bonds: BondSet) -> tuple[sp.csr_matrix, sp.csc_matrix, np.ndarray, np.ndarray]:
@@ -639,7 +652,10 @@ def cache_key(E_target: float, nu_target: float, n_particles: int, dispersion: f
            "constants": {k: repr(float(v)) for k, v in dict(SIDE=SIDE, ASPECT=ASPECT, SLAB=SLAB,
                                                                 GAUGE_MARGIN=GAUGE_MARGIN,
                                                                 LATERAL_MARGIN=LATERAL_MARGIN, STRAIN=STRAIN,
-                                                                NU_TOL=NU_TOL).items()}}
+                                                                NU_TOL=NU_TOL,
+                                                                SURFACE_LAYER=_packing.SURFACE_LAYER,
+                                                                SURFACE_BOND_FACTOR=_packing.SURFACE_BOND_FACTOR
+                                                                ).items()}}
     return key, hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
 
 

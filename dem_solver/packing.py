@@ -106,6 +106,10 @@ MAX_RELAX_STEPS = 200_000
 MAX_DECOMPRESS = 8        # secant rounds of the decompression
 CHUNK = 500               # kernel steps between progress updates
 
+# surface correction of the bonds (see :func:`surface_bond_factor`)
+SURFACE_LAYER = 1.5       # centres closer than this to a free lateral surface form its layer, mean radii
+SURFACE_BOND_FACTOR = 1.3  # E_mu factor of the bonds with an end in that layer
+
 # reasons returned by the run kernel
 _STEPS_DONE, _REBUILD, _GROWN, _CONVERGED = 0, 1, 2, 3
 
@@ -503,6 +507,28 @@ def find_bonds(positions: np.ndarray, radii: np.ndarray, gap: float) -> np.ndarr
     d = np.linalg.norm(x[cand[:, 1]] - x[cand[:, 0]], axis=1)
     pairs = cand[d - r[cand[:, 0]] - r[cand[:, 1]] < gap]
     return np.ascontiguousarray(pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))])
+
+
+def surface_bond_factor(depth: np.ndarray, pairs: np.ndarray, mean_radius: float, layer: float = SURFACE_LAYER,
+                        factor: float = SURFACE_BOND_FACTOR) -> np.ndarray:
+    """(m,) multiplier of E_mu: ``factor`` for the bonds with an end whose centre lies less than
+    ``layer`` mean radii from a free lateral surface (``depth`` (n,), m), 1 elsewhere.
+
+    Why: the spheres packed against a wall form a layer one sphere thick whose centres sit about
+    one radius inside the surface, bonded on one side only (coordination ~4 against ~6.5 in the
+    bulk). Their Voronoi share of the section is full, their stiffness is not: in linear static
+    tests of cylinders (D = 33 mean radii) the layer acts as if the section were ~0.35 mean radii
+    thinner in tension and ~0.45 in shear. A tension calibration on boxes of the same size hides
+    this in EA, but the outer fibres weigh twice as much in bending and torsion: GJ / EA came out
+    6.5 % and EI / EA 3.6 % below the continuum, and the validation beams ~5 % too soft in
+    torsion. Carving the specimen out of a larger packing (no wall) does not help: the cut
+    spheres lose their outer bonds just the same (GJ / EA 0.94). With the layer's bonds stiffened
+    by 1.3 (the same rule in the calibration boxes, see :mod:`dem_solver.calibration`), GJ / EA
+    and EI / EA come within ~2 % of 1 (tests/test_packing.py, and the figures in README.md).
+    """
+    near = np.asarray(depth, float) < layer * mean_radius
+    pairs = np.asarray(pairs, np.int64)
+    return np.where(near[pairs[:, 0]] | near[pairs[:, 1]], float(factor), 1.0)
 
 
 def fabric_tensor(positions: np.ndarray, pairs: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

@@ -16,7 +16,8 @@ from common.numerics.beam_theory import beam_theory, response_along_load, respon
 from dem_solver.beam3d import build_beam
 from interface_server.local import run_local
 
-pytestmark = pytest.mark.slow
+# hours, not the default tests' 10 minutes: the paper beam packs 71 000 spheres and runs ~20 000 steps
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(6 * 3600)]
 
 PAPER_DEM = {"validation-tension": (4.44e-6, 14235), "validation-bending": (5.86e-4, 1594),
              "validation-torsion": (2.34e-3, 9252), "paper-beam": (0.083e-3, 72408)}
