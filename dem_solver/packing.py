@@ -58,6 +58,14 @@ parallel reductions), the pair list is ordered by particle then cell, the
 random numbers come from one ``default_rng(seed)`` stream: the same seed
 gives a bit-identical packing on the same platform and library versions.
 
+Memory order: every packing returned (computed or cached) is in Morton
+(Z-order) order of cells of one mean radius (:func:`morton_order`), and its
+bonds sorted by (i, j) follow it; the cooker itself works in an x-major cell
+order, so the cached positions (and the cache key) do not depend on it.
+
+Surface correction: :func:`surface_bond_factor` (used by the beams and the
+calibration, not part of the packing or its cache).
+
 Cache: ``<cache_dir>/packing-<hash>.npz`` with the hash of every input (the
 domain's :meth:`~dem_solver.geometry.Solid.describe`, counts, dispersion,
 seed, target, overlap limit, :data:`CODE_VERSION`); ``cache_dir`` defaults to
