@@ -541,6 +541,9 @@ class Coupler3D:
         if self.block_diagonal:
             self._S_C = self._scalar_operator("cnem", l)
             self._S_D = self._scalar_operator("dem", l)
+            # per-step products precomputed: g_C = G_C lambda, g_D = G_D lambda (csr, transposes formed once)
+            self._G_C = (sp.diags(-self.Minv_C) @ self._S_C.T).tocsr()
+            self._G_D = (sp.diags(self.minv_D) @ self._S_D.T).tocsr()
             self._A_solve = self._A(l, True)
             self.A = sp.kron(self._A_solve, sp.identity(3), format="csc")
         else:
@@ -592,8 +595,13 @@ class Coupler3D:
         r = self._project(v_c, v_d)
         if self.block_diagonal:
             lam = self._lu.solve(np.ascontiguousarray(r))
-            g_c = -self.Minv_C[:, None] * (self._S_C.T @ lam)
-            g_d = self.minv_D[:, None] * (self._S_D.T @ lam)
+            g_c = self._G_C @ lam
+            g_d = self._G_D @ lam
+            # C_C (v_C + dt/2 g_C) - c_D (v_D + dt/2 g_D) = r - A lambda: one n_B x n_B product
+            after = (r - self._A_solve @ lam) / self.volumes[:, None]
+            return {"g_cnem": g_c, "g_dem": g_d, "lambda": lam,
+                    "residual_before": float(np.max(np.abs(r / self.volumes[:, None]))),
+                    "residual": float(np.max(np.abs(after)))}
         else:
             lam = self._lu.solve(r.ravel()).reshape(-1, 3)
             g_c = -self.Minv_C[:, None] * (self.C_C.T @ lam.ravel()).reshape(-1, 3)
