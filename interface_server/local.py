@@ -16,7 +16,7 @@ from common.io.scene import Scene
 from common.numerics.timestep import choose_dt, n_steps_for
 from interface_server.coupling import Coupler, SideData
 from interface_server.coupling3d import Coupler3D
-from interface_server.server import build_coupler
+from interface_server.server import build_coupler, check_conditioning
 
 
 @dataclass
@@ -51,6 +51,7 @@ def run_local(scene: Scene, engines: dict, n_steps: int | None = None, record_ev
         cp = scene.coupling
         sides = {r: SideData.from_message(r, e.bridge_description()) for r, e in engines.items()}
         coupler = build_coupler(scene, sides["cnem"], sides["dem"], dt)
+        check_conditioning(coupler.cond_A, scene)      # the interface process refuses the same A
     for e in engines.values():
         e.start(dt)
     run = LocalRun(dt, n, coupler, {r: [e.sample()] for r, e in engines.items()})
