@@ -13,7 +13,7 @@ import pytest
 
 from cnem_solver import eigen
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]   # ~15 min on a loaded 2-core machine
 
 
 def test_cnem_free_cube_spectrum_plain_vs_stabilised():
