@@ -531,8 +531,19 @@ def surface_bond_factor(depth: np.ndarray, pairs: np.ndarray, mean_radius: float
     6.5 % and EI / EA 3.6 % below the continuum, and the validation beams ~5 % too soft in
     torsion. Carving the specimen out of a larger packing (no wall) does not help: the cut
     spheres lose their outer bonds just the same (GJ / EA 0.94). With the layer's bonds stiffened
-    by 1.3 (the same rule in the calibration boxes, see :mod:`dem_solver.calibration`), GJ / EA
-    and EI / EA come within ~2 % of 1 (tests/test_packing.py, and the figures in README.md).
+    by 1.3 (the same rule in the calibration boxes, see :mod:`dem_solver.calibration`, which then
+    fits E_mu = 232.5 GPa instead of 247.2) the static section rigidities against the continuum
+    (:func:`dem_solver.section.section_stiffness`, L = 6 mm, D = 2 mm) were::
+
+        D / Rm   layer factor  EA      GJ      EI
+        33       1.0           0.998   0.933   0.962
+        33       1.3           1.001   0.981   1.010
+        40       1.0           1.009   0.963   0.960
+        40       1.3           0.999   0.992   0.990
+
+    and the validation beams' torsion mean went from +5.1 % to +0.5 % (README.md). The layer
+    depth and the factor are one measured choice (single samples scatter by ~1 %), not a fit
+    per geometry; tests/test_dem_section.py checks the rule and the layer's profile.
     """
     near = np.asarray(depth, float) < layer * mean_radius
     pairs = np.asarray(pairs, np.int64)
