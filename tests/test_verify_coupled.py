@@ -20,6 +20,11 @@ moved it (tension, 1 mm: mean error +2.1 % -> +0.7 %, rel L2 to the full CNEM 2.
 Asserted: constraint residual < 1e-8 m/s, and the coupling adds at most 1 % (means) and 0.5 %
 (f0) to the larger error of its two models against theory. The 2 % rel-L2 goal and the theory
 goals (means 2 %, f0 1 %) are xfail tests, reported in the table.
+
+Known failure at BDCOUPLE_VERIFY_RADIUS=0.7mm: the coupled DEM packing (with the lead) holds a
+bonded pair of loaded particles detached from the body at x = 98.8-99.4 mm (the DEM keeps every
+bonded particle, not only the body's connected component); it flies off under the load and the
+coupled tension mean comes out 43x theory.
 """
 from __future__ import annotations
 
