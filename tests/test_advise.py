@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from common.cli.advise import adjusted_h_B, advise, deviation, explain_rules
+from common.cli.advise import adjusted_h_B, advise, detached_particles, deviation, explain_rules
 from common.errors import SceneError
 from common.io.scene import load_scene
 from common.numerics.coupling_rules import bridging_width, mediator_spacing, resolve
@@ -135,3 +135,18 @@ def test_dem_lead_extends_the_dem_only():
         load_scene("validation-tension", ["model=coupled", "regions.dem_lead=80mm"])
     values, lines, warns = explain_rules(load_scene("validation-tension", ["model=coupled"]))
     assert values["dem_lead"] == pytest.approx(3e-3) and any("dem_lead" in w for w in warns)
+
+
+def test_detached_particles_found():
+    class _S:
+        n = 5
+
+    class _B:
+        pairs = np.array([[0, 1], [1, 2], [3, 4]])
+
+    class _D:
+        state, bonds = _S(), _B()
+
+    assert detached_particles(_D()) == [3, 4]      # the pair 3-4 is not bonded to the body 0-1-2
+    _B.pairs = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
+    assert detached_particles(_D()) == []

@@ -81,7 +81,7 @@ def explain_rules(scene: Scene) -> tuple[dict, list[str], list[str]]:
         lines.append(f"L_B = {_mm(cp.L_B)}: {lb_rule.reason}")
     else:
         lines.append(f"L_B = {_mm(cp.L_B)}: given (the rule would choose {_mm(lb_rule.value)})")
-        if cp.L_B < lb_rule.value:
+        if cp.L_B < lb_rule.value - h_D * (1 - 1e-9):        # the rule rounds up to whole radii
             warns.append(f"L_B = {_mm(cp.L_B)} is narrower than the rule's {_mm(lb_rule.value)} ({lb_rule.reason})")
     if "h_B" in cp.auto:
         lines.append(f"h_B = {_mm(cp.h_B)}: {hb_rule.reason}")
@@ -121,11 +121,24 @@ def inspect(scene: Scene) -> tuple[dict, object]:
     sides = {r: SideData.from_message(r, e.bridge_description()) for r, e in engines.items()}
     dt = choose_dt(scene, min(e.critical_dt() for e in engines.values()))
     coupler = build_coupler(scene, sides["cnem"], sides["dem"], dt)
-    counts = {"cnem_in_zone": int(np.sum(c.in_zone)), "cnem_bridge": int(c.bridge.size),
+    detached = detached_particles(d)
+    counts = {"detached": detached, "detached_x": [float(d.x0[i, 0]) for i in detached], "cnem_in_zone": int(np.sum(c.in_zone)), "cnem_bridge": int(c.bridge.size),
               "particles_in_zone": int(np.sum(d.in_zone)), "particles_bridge": int(d.bridge.size),
               "mediator": int(coupler.n_mediator), "uncovered": float(coupler.volume_lost),
               "dt": float(dt), "particles": int(d.n_dofs), "cnem_nodes": int(c.n_dofs)}
     return counts, coupler
+
+
+def detached_particles(dem) -> list[int]:
+    """Particles of a DEM engine in bonded clusters detached from the body (its largest connected
+    component of the bond graph): they fly off under a load or a correction."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    n, pairs = dem.state.n, np.asarray(dem.bonds.pairs)
+    g = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(g, directed=False)
+    return np.flatnonzero(label != np.argmax(np.bincount(label))).tolist()
 
 
 def advise(name: str, overrides: list[str] | None = None, *, check: bool = False, reference: str = "cnem",
@@ -158,6 +171,10 @@ def advise(name: str, overrides: list[str] | None = None, *, check: bool = False
     if counts["particles_bridge"] < MIN_PARTICLES_PER_MEDIATOR_NODE * counts["mediator"]:
         warns.append(f"{counts['particles_bridge']} bridge particles for {counts['mediator']} mediator nodes: the "
                      f"mediator is finer than the DEM can carry (c_D has a null space); raise h_B")
+    if counts["detached"]:
+        xs = ", ".join(f"{v * 1e3:.4g}" for v in counts["detached_x"][:6])
+        warns.append(f"{len(counts['detached'])} DEM particles form bonded clusters detached from the body "
+                     f"(x = {xs} mm): they fly off under a load; change dem.seed")
     if counts["uncovered"] > MAX_UNCOVERED:
         warns.append(f"the particle hull leaves {100 * counts['uncovered']:.0f} % of the zone uncovered (particles "
                      f"stop ~R inside its faces): widen L_B or use smaller particles")
