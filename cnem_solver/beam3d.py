@@ -162,6 +162,7 @@ class CnemBeam3D:
     bridge: np.ndarray = field(default=None)    # int, bridge nodes (coupled), else empty
     in_zone: np.ndarray = field(default=None)   # bool (n,), node in the bridging zone
     free_end: bool = True                       # the free-end face x = L belongs to this model
+    K_energy: sp.csr_matrix | None = None       # particle form: the weighted K for the energies (K is W K0)
     u: np.ndarray = field(default=None)
     v: np.ndarray = field(default=None)
     acc: np.ndarray = field(default=None)
@@ -175,6 +176,8 @@ class CnemBeam3D:
         n = self.x0.shape[0]
         self._free = np.flatnonzero(~self.fixed)
         self.K_ff = self.K[self._free][:, self._free].tocsr()
+        self._K_energy_ff = (self.K_ff if self.K_energy is None
+                             else self.K_energy[self._free][:, self._free].tocsr())
         self._fixed_nodes = self.fixed.reshape(n, 3)
         self._inv_m = (1.0 / self.mass).reshape(n, 3)
         for name in ("u", "v", "acc", "g"):
@@ -226,8 +229,12 @@ class CnemBeam3D:
 
     def omega_max(self, tol: float = 1e-8) -> float:
         """Largest circular frequency (rad/s) of the clamped beam: sqrt of the top eigenvalue of M^-1 K."""
-        s = 1.0 / np.sqrt(self.mass[self._free])
-        A = (sp.diags(s) @ self.K_ff @ sp.diags(s)).tocsr()
+        K, m = self.K_ff, self.mass[self._free]
+        if self.K_energy is not None:  # particle form: (W M)^-1 (W K0) = M^-1 K0, the unweighted frequencies
+            w = np.repeat(self.alpha, 3)[self._free]
+            K, m = (sp.diags(1.0 / w) @ K).tocsr(), m / w
+        s = 1.0 / np.sqrt(m)
+        A = (sp.diags(s) @ K @ sp.diags(s)).tocsr()
         v0 = np.random.default_rng(12345).standard_normal(A.shape[0])
         lam = spla.eigsh(A, k=1, which="LA", tol=tol, v0=v0, return_eigenvectors=False)
         return float(math.sqrt(max(float(lam[0]), 0.0)))
@@ -295,9 +302,9 @@ class CnemBeam3D:
         return float(0.5 * np.dot(self.mass, (self.v * self.v).reshape(-1)))
 
     def internal_energy(self) -> float:
-        """1/2 u . K u, J."""
+        """1/2 u . K u, J (particle form: with the weighted K of the bond form; not conserved)."""
         uf = self.u.reshape(-1)[self._free]
-        return float(0.5 * uf @ (self.K_ff @ uf))
+        return float(0.5 * uf @ (self._K_energy_ff @ uf))
 
     def cell_energies(self, u: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Weighted elastic energy per nodal cell (n,) and per stabilisation sub-cell (ns,), J:
@@ -447,9 +454,13 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
         m_dof = np.repeat(inertia_matched_mass(m_dof[0::3], x, polar), 3)
     n = nodes.n
     coupled = scene.model == "coupled"
+    K_energy = None
     if coupled:
         alpha, bridge, in_zone = _bridge_weights(scene, x, h)
         K = weighted_stiffness(ni, mat.E, mat.nu, alpha, a=stabilisation)
+        if scene.coupling.force_weighting == "particle":  # each node's own weight on its total force
+            K_energy = K
+            K = (sp.diags(np.repeat(alpha, 3)) @ stiffness(ni, mat.E, mat.nu, a=stabilisation)).tocsr()
         m_dof = m_dof * np.repeat(alpha, 3)
     else:
         alpha, bridge, in_zone = np.ones(n), np.zeros(0, dtype=np.int64), np.zeros(n, bool)
@@ -485,7 +496,7 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
     beam = CnemBeam3D(role="cnem", scene=scene, nodes=nodes, tri=tri, ni=ni, K=K, mass=m_dof, fixed=fixed,
                       loaded=loaded, face_weight=w, load_dir=share, checkpoints=cps,
                       stabilisation=float(stabilisation), x0=x.copy(), alpha=alpha, bridge=bridge,
-                      in_zone=in_zone, free_end=free_end)
+                      in_zone=in_zone, free_end=free_end, K_energy=K_energy)
     if notched:
         beam._theory = notched_box_theory(scene)
     if coupled:

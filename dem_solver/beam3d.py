@@ -110,10 +110,18 @@ class Beam3D:
         f[self.loaded] = self._load_factor(t) * self.load_dir * self.w_particle[self.loaded, None]
         return f
 
+    @property
+    def particle_form(self) -> bool:
+        """The ``particle`` force weighting: unweighted bonds, each particle's weight on its total force."""
+        return self.coupled and self.scene.coupling.force_weighting == "particle"
+
     def critical_dt(self) -> float:
-        """2 / omega_max with rotations, of the unclamped (weighted) beam (clamping only raises it), s."""
+        """2 / omega_max with rotations, of the unclamped (weighted) beam (clamping only raises it), s.
+
+        In the particle form (w_i f_i) / (w_i m_i) = f_i / m_i: the weighted system's frequencies are the
+        unweighted beam's."""
         if self._dt_crit is None:
-            if self.coupled:
+            if self.coupled and not self.particle_form:
                 self._dt_crit = float(vv.critical_time_step(self.state, self.bonds, method="lanczos",
                                                             bond_weight=self.w_bond, mass=self.wmass,
                                                             inertia=self.winertia))
@@ -137,7 +145,10 @@ class Beam3D:
         self.dt = float(dt)
         self.state.v[self.clamped] = 0.0
         self.state.w[self.clamped] = 0.0
-        if self.coupled:
+        if self.particle_form:
+            self.dyn = vv.init(self.state, self.bonds, mass=self.wmass, inertia=self.winertia,
+                               f_ext=self._f_ext(0.0), fixed=self.clamped, force_scale=self.w_particle)
+        elif self.coupled:
             self.dyn = vv.init(self.state, self.bonds, bond_weight=self.w_bond, mass=self.wmass,
                                inertia=self.winertia, f_ext=self._f_ext(0.0), fixed=self.clamped)
         else:
@@ -180,6 +191,8 @@ class Beam3D:
         ke_p = 0.5 * (self.wmass * np.sum(s.v**2, axis=1) + self.winertia * np.sum(s.w**2, axis=1))
         if self.dyn is not None:
             ie_b = self.dyn.field.energy(s.x, s.q)
+            if self.particle_form:  # no energy of its own: report the bond-weighted one (not conserved)
+                ie_b = ie_b * self.w_bond
         else:
             ie_b = np.zeros(self.bonds.m)
         ke, ie = float(ke_p.sum()), float(ie_b.sum())

@@ -150,6 +150,14 @@ class Dynamics:
     f_ext: np.ndarray | None = None
     t_ext: np.ndarray | None = None
     fixed: np.ndarray | None = None
+    force_scale: np.ndarray | None = None
+
+    def scale_internal(self) -> None:
+        """Multiply the bond forces and torques by ``force_scale`` (n,): the ``particle`` force weighting,
+        each particle's own weight on its total internal force (no-op when None)."""
+        if self.force_scale is not None:
+            self.f *= self.force_scale[:, None]
+            self.t *= self.force_scale[:, None]
 
     def fixed_index(self) -> np.ndarray:
         """The fixed particles as int64 indices (cached per ``fixed`` array)."""
@@ -163,6 +171,7 @@ class Dynamics:
     def update_forces(self, state: ParticleState) -> None:
         """f, t at the current state: bond forces plus the external loads (zero on fixed particles)."""
         self.field.forces(state.x, state.q, self.f, self.t)
+        self.scale_internal()
         if self.f_ext is not None:
             self.f += self.f_ext
         if self.t_ext is not None:
@@ -183,12 +192,15 @@ class Dynamics:
 def init(state: ParticleState, bonds: BondSet, *, bond_weight: np.ndarray | float | None = None,
          mass: np.ndarray | None = None, inertia: np.ndarray | None = None,
          f_ext: np.ndarray | None = None, t_ext: np.ndarray | None = None,
-         fixed: np.ndarray | None = None, parallel: bool = False) -> Dynamics:
+         fixed: np.ndarray | None = None, parallel: bool = False,
+         force_scale: np.ndarray | None = None) -> Dynamics:
     """Prepare the force field and the forces at the initial state (g = 0).
 
     ``bond_weight`` (m,) or scalar: per-bond weights (bridging domain: alpha at
     the bond midpoint); ``mass``, ``inertia`` (n,): weighted masses/inertias;
-    ``parallel``: use the per-bond parallel kernel and the race-free gather.
+    ``parallel``: use the per-bond parallel kernel and the race-free gather;
+    ``force_scale`` (n,): per-particle factors on the internal forces and
+    torques (the ``particle`` force weighting; not action = reaction).
     """
     n = state.n
     m_ = state.mass if mass is None else np.ascontiguousarray(mass, dtype=float)
@@ -198,8 +210,12 @@ def init(state: ParticleState, bonds: BondSet, *, bond_weight: np.ndarray | floa
     if np.any(m_ <= 0) or np.any(i_ <= 0):
         raise ValueError("mass and inertia must be > 0 (clip the bridging weights to [eps, 1 - eps])")
     field = BondForceField(bonds, n, bond_weight, parallel=parallel)
+    if force_scale is not None:
+        force_scale = np.ascontiguousarray(force_scale, dtype=float)
+        if force_scale.shape != (n,):
+            raise ValueError(f"force_scale must have shape ({n},)")
     dyn = Dynamics(field=field, mass=m_, inertia=i_, f=np.zeros((n, 3)), t=np.zeros((n, 3)),
-                   g=np.zeros((n, 3)), f_ext=f_ext, t_ext=t_ext, fixed=fixed)
+                   g=np.zeros((n, 3)), f_ext=f_ext, t_ext=t_ext, fixed=fixed, force_scale=force_scale)
     dyn.update_forces(state)
     return dyn
 
@@ -216,6 +232,7 @@ def predict(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
     n = state.n
     kick_drift(state.x, state.v, state.q, state.w, dyn.f, dyn.t, dyn.g, dyn.mass, dyn.inertia, float(dt))
     dyn.field.forces(state.x, state.q, dyn.f, dyn.t)
+    dyn.scale_internal()
     f_ext, has_f = _as_loads(dyn.f_ext, n)
     t_ext, has_t = _as_loads(dyn.t_ext, n)
     add_loads_kick(state.v, state.w, dyn.f, dyn.t, f_ext, t_ext, dyn.fixed_index(), dyn.mass, dyn.inertia,

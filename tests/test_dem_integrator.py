@@ -239,3 +239,26 @@ def test_fused_step_matches_the_numpy_reference(loads):
     assert np.max(np.abs(dyn_a.f - dyn_b.f)) <= 1e-9 * np.max(np.abs(dyn_b.f))
     if loads:
         assert np.all(st_a.v[:3] == 0.0) and np.all(st_a.w[:3] == 0.0)  # fixed particles never move
+
+
+def test_particle_force_weighting_scales_each_particles_total_force():
+    """force_scale w: w_i (f_i, t_i) on masses w_i m_i moves exactly like the unweighted system, and a
+    non-uniform w breaks action = reaction (the 'particle' form's known defect, PHYSICS.md section 3)."""
+    rng = np.random.default_rng(1)
+    st0, bonds = cluster(rng, (3, 2, 2))
+    kick(rng, st0)
+    dt = 0.5 * dem.critical_time_step(st0, bonds)
+    w = rng.uniform(0.2, 0.9, st0.n)
+    a, b = st0.copy(), st0.copy()
+    run(a, bonds, dt, 100)
+    run(b, bonds, dt, 100, mass=w * st0.mass, inertia=w * st0.inertia, force_scale=w)
+    # (w f) / (w m) = f / m to round-off; the same strain-conditioned bound as the uniform-weight test
+    np.testing.assert_allclose(b.x - st0.x, a.x - st0.x, rtol=0, atol=1e-8 * np.abs(a.x - st0.x).max())
+    np.testing.assert_allclose(b.w, a.w, rtol=0, atol=1e-8 * np.abs(a.w).max())
+    # the internal forces no longer sum to zero (no action = reaction): net force of the order of the forces
+    dyn = dem.init(b, bonds, force_scale=w)
+    dyn0 = dem.init(b, bonds)
+    assert np.abs(dyn0.f.sum(axis=0)).max() < 1e-9 * np.abs(dyn0.f).max()
+    assert np.abs(dyn.f.sum(axis=0)).max() > 1e-3 * np.abs(dyn.f).max()
+    with pytest.raises(ValueError, match="force_scale"):
+        dem.init(b, bonds, force_scale=w[:-1])

@@ -43,9 +43,14 @@ def test_windowed_rel_l2():
 
 @pytest.mark.integration
 def test_one_variation_against_the_references(tmp_path):
-    v = studies("0.2mm")["weight-shape"][1:]  # cubic
+    all_ = studies("0.2mm")
+    v = all_["weight-shape"][1:] + [x for x in all_["weights3d"] if x[0] == "alpha 0.3 particle"]
     rows = run_beam_study("weight-shape", tmp_path / "s", radius="0.2mm", variations=v)
-    (row,) = rows
+    row, particle = rows
+    # the 'particle' force weighting with constant alpha = 0.3 reflects like an impedance jump, as the
+    # paper found: measured t 1.36, r -0.38 (impedance analogy 1.40 / -0.40, paper 1.44 / -0.44); the
+    # bounds leave room for the 3D plateaus' ringing and fail the bond form (t ~ 0.95, r ~ 0.04)
+    assert 1.2 < particle.t < 1.6 and -0.55 < particle.r < -0.25
     # measured (R = 0.2 mm): t 0.91, r 0.06 -- smooth weights transmit the step nearly whole; the
     # coupled history follows the full DEM's within ~8 % before the clamp echo (a coarse, ringing 3D DEM)
     assert 0.8 < row.t < 1.1 and abs(row.r) < 0.15
