@@ -214,6 +214,18 @@ class Beam3D:
         return {"fields/time": self.t, "fields/u": (self.state.x - self.x0).copy(), "fields/v": self.state.v.copy()}
 
 
+def largest_bonded_component(n: int, pairs: np.ndarray) -> np.ndarray:
+    """Mask (n,) of the particles in the largest connected component of the bond graph."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if n == 0:
+        return np.zeros(0, bool)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    return label == np.argmax(np.bincount(label))
+
+
 def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     """Pack, bond and load the scene's cylinder."""
     from dem_solver.geometry import Cylinder
@@ -226,12 +238,15 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     pk = pack(domain, mean_radius=dem.mean_radius, dispersion=dem.dispersion, seed=dem.seed,
               bond_gap=dem.bond_gap, progress=progress)
     x, radius, pairs = np.asarray(pk.positions, float), np.asarray(pk.radii, float), np.asarray(pk.bond_pairs, np.int64)
-    # rattlers (no bond) would float free in a bonded DEM: drop them (~0.4 % of a packing)
-    keep = np.bincount(pairs.ravel(), minlength=x.shape[0]) > 0
+    # rattlers (no bond, ~0.4 % of a packing) and small bonded clusters detached from the body would
+    # float free in a bonded DEM (a detached pair at a loaded end flies off): keep the largest component
+    keep = largest_bonded_component(x.shape[0], pairs)
     if not keep.all():
         new_index = np.cumsum(keep) - 1
+        n_free = int((np.bincount(pairs.ravel(), minlength=x.shape[0]) == 0).sum())
+        pairs = pairs[keep[pairs[:, 0]] & keep[pairs[:, 1]]]
         x, radius, pairs = x[keep], radius[keep], new_index[pairs]
-        log.info("dropped %d unbonded particles", int((~keep).sum()))
+        log.info("dropped %d particles outside the bonded body (%d of them unbonded)", int((~keep).sum()), n_free)
     volume = math.pi * D**2 / 4 * (x_hi - x_lo)
     density = mat.rho * volume / float(np.sum(4.0 / 3.0 * math.pi * radius**3))
     state = ParticleState.from_spheres(x, radius, density)

@@ -83,3 +83,11 @@ def test_loads_move_the_free_end_the_right_way(kind, scene_name, mag):
     else:
         rot = run.series("dem", "free_end/rotation")
         assert rot.max() > 0  # positive torque about +x turns the free end positively
+
+
+def test_only_the_largest_bonded_body_is_kept():
+    from dem_solver.beam3d import largest_bonded_component
+
+    # a 4-chain, a detached bonded pair and a rattler
+    pairs = np.array([[0, 1], [1, 2], [2, 3], [4, 5]])
+    assert largest_bonded_component(7, pairs).tolist() == [True] * 4 + [False] * 3
