@@ -223,7 +223,9 @@ class CnemBeam3D:
         return f.reshape(u.shape)
 
     def _acceleration(self, f_ext: np.ndarray) -> np.ndarray:
-        a = (self.internal_force(self.u) + f_ext) * self._inv_m
+        f_int = self.internal_force(self.u)
+        self._f_int_at = (self.step, f_int)  # reused by the energies of this step's sample
+        a = (f_int + f_ext) * self._inv_m
         a[self._fixed_nodes] = 0.0
         return a
 
@@ -301,10 +303,25 @@ class CnemBeam3D:
         """1/2 v . M v, J."""
         return float(0.5 * np.dot(self.mass, (self.v * self.v).reshape(-1)))
 
+    def _energy_force(self) -> np.ndarray:
+        """-K u (n, 3) N at the current u with the energy's K: the step's internal force when it is that
+        (bond form, u unchanged since the force was computed), else one product."""
+        cached = getattr(self, "_f_int_at", None)
+        if self.K_energy is None and cached is not None and cached[0] == self.step:
+            return cached[1]
+        f = np.zeros(self.u.size)
+        f[self._free] = -(self._K_energy_ff @ self.u.reshape(-1)[self._free])
+        return f.reshape(self.u.shape)
+
+    def nodal_energies(self) -> np.ndarray:
+        """Elastic energy attributed to the nodes, 1/2 u_i . (K u)_i (n,), J:
+        sums to 1/2 u . K u exactly and costs nothing beyond the step's force (a nodal split; the
+        cell split of :meth:`cell_energies` is the positive one, ~7x the cost of a step)."""
+        return -0.5 * np.sum(self.u * self._energy_force(), axis=1)
+
     def internal_energy(self) -> float:
         """1/2 u . K u, J (particle form: with the weighted K of the bond form; not conserved)."""
-        uf = self.u.reshape(-1)[self._free]
-        return float(0.5 * uf @ (self._K_energy_ff @ uf))
+        return float(np.sum(self.nodal_energies()))
 
     def cell_energies(self, u: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Weighted elastic energy per nodal cell (n,) and per stabilisation sub-cell (ns,), J:
@@ -347,16 +364,16 @@ class CnemBeam3D:
         return float(r["free_end/displacement"][1 if kind == "transverse" else 0])
 
     def sample(self) -> dict:
-        ke, ie = self.kinetic_energy(), self.internal_energy()
+        e_nodes = self.nodal_energies()
+        ke, ie = self.kinetic_energy(), float(e_nodes.sum())
         m = self.mass[0::3]
         vel = np.array([np.dot(m[s], self.v[s, 0]) / m[s].sum() for _, s, _ in self.checkpoints])
         disp = np.array([np.dot(m[s], self.u[s, 0]) / m[s].sum() for _, s, _ in self.checkpoints])
         overlap = 0.0
         if self.coupled:
-            e_nodal, e_sub = self.cell_energies()
             ke_n = 0.5 * np.sum(self.mass.reshape(-1, 3) * self.v * self.v, axis=1)
             z = self.in_zone
-            overlap = float(ke_n[z].sum() + e_nodal[z].sum() + e_sub[z[self.ni.sub_node]].sum())
+            overlap = float(ke_n[z].sum() + e_nodes[z].sum())
         out = {"time": self.t, "step": self.step, "energy/kinetic": ke, "energy/internal": ie,
                "energy/external_work": self.external_work, "energy/pure": ke + ie - overlap,
                "energy/overlap": overlap, "checkpoints/velocity": vel, "checkpoints/displacement": disp}

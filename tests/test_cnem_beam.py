@@ -270,3 +270,21 @@ def test_critical_time_step():
     # its shadow energy; unstable: the top mode grows by ~1.9 per step (omega dt = 2.1)
     assert results[0.95] < 100
     assert results[1.05] > 1e10
+
+
+def test_nodal_energies_sum_to_the_quadratic_form():
+    """The sample's cheap nodal split of the elastic energy sums to 1/2 u.K u (with or without the step's force)."""
+    from common.io.scene import load_scene
+    from cnem_solver.beam3d import build_beam
+
+    b = build_beam(load_scene("validation-tension", ["model=cnem", "cnem.h=8mm"]))
+    b.start(0.5 * b.critical_dt())
+    for _ in range(20):
+        b.predict()
+        b.correct(None)
+    uf = b.u.reshape(-1)
+    exact = 0.5 * uf @ (b.K @ uf)
+    assert exact > 0
+    assert math.isclose(b.internal_energy(), exact, rel_tol=1e-12)  # from the step's cached force
+    b.step += 1  # invalidate the cache: the explicit product gives the same
+    assert math.isclose(float(b.nodal_energies().sum()), exact, rel_tol=1e-12)
