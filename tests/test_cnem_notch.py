@@ -187,3 +187,19 @@ def test_notched_beam_scene():
                             (["geometry.notch_x=1mm"], "geometry.notch_x")):
         with pytest.raises(SceneError, match=field):
             load_scene("notched-beam", override)
+
+
+@pytest.mark.integration
+def test_notched_run_reports_an_estimate_not_a_beam_theory(tmp_path):
+    """A notched box has no closed-form theory: the summary carries the labelled 1D estimate instead."""
+    from common.cli.launcher import launch
+    from common.io.report import make_plots, summarize
+    from common.io.scene import load_scene
+
+    scene = load_scene("notched-beam", ["cnem.h=5mm", "time.duration=30us"])
+    code, run = launch(scene, tmp_path, progress=False, run_dir=tmp_path / "run")
+    assert code == 0
+    s = summarize(run)
+    assert s["theory_u_mean"] is None and s["theory_f0"] is None  # not the cylinder formula
+    assert s["estimate_u_mean"] > 0 and "notched box" in s["estimate_note"]
+    assert any(p.name == "free_end.png" for p in make_plots(run))

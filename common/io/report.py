@@ -874,12 +874,22 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
     if scene.dim != 3:
         return {}
     g, m, ld = scene.geometry, scene.material, scene.load
-    th = beam_theory(ld.kind, ld.magnitude, g.length, g.diameter, m.E, m.nu, m.rho)
     role = "dem" if "dem" in solver_roles else (solver_roles[0] if solver_roles else None)
     d = _role_data(run, role) if role else None
-    out = {"theory_u_mean": th["u_mean"], "theory_f0": th["f0"], "response": th["response"],
-           "u_mean": None, "f0": None}
-    tension = ld.kind == "step"  # a bar in tension: the next longitudinal modes f1 = 3 f0, f2 = 5 f0 too
+    if g.kind == "notched-box":  # no closed-form theory: the 1D estimate, labelled as one
+        from cnem_solver.beam3d import notched_box_theory
+
+        est = notched_box_theory(scene)
+        out = {"theory_u_mean": None, "theory_f0": None, "response": est["response"], "u_mean": None, "f0": None,
+               "estimate_u_mean": est["u_mean"], "estimate_f0": est["f0"],
+               "estimate_note": "notched box: 1D elongation F/E((L - w)/A + w/A_lig) (short of the 3D value by "
+                                "the notch's stress concentration) and the un-notched quarter-wave c/(4L)"}
+        tension = False
+    else:
+        th = beam_theory(ld.kind, ld.magnitude, g.length, g.diameter, m.E, m.nu, m.rho)
+        out = {"theory_u_mean": th["u_mean"], "theory_f0": th["f0"], "response": th["response"],
+               "u_mean": None, "f0": None}
+        tension = ld.kind == "step"  # a bar in tension: the next longitudinal modes f1 = 3 f0, f2 = 5 f0 too
     if tension:
         out.update({"theory_f1": th["f1"], "theory_f2": th["f2"], "f1": None, "f2": None})
     if d is None:
@@ -1070,7 +1080,7 @@ def _plot_free_end(run: dict, roles: list[str], title: str, tf: tuple[float, str
                    out: list[Path]) -> None:
     """Free-end response along the load vs time (3D beams), its time mean, and the static theory value."""
     m = _beam_metrics(run, roles)
-    if not m or m.get("theory_u_mean") is None:
+    if not m or (m.get("theory_u_mean") is None and m.get("estimate_u_mean") is None):
         log.info("not a 3D beam run: %s skipped", path.name)
         return
     from common.io.scene import loads_scene
@@ -1095,12 +1105,15 @@ def _plot_free_end(run: dict, roles: list[str], title: str, tf: tuple[float, str
         log.info("no free-end history: %s skipped", path.name)
         return
     unit = "rad" if m.get("response") == "rotation" else "m"
-    ax.axhline(m["theory_u_mean"], color="k", ls="--", lw=1, label=f"static theory {m['theory_u_mean']:.4g} {unit}")
+    ref, ref_label = ((m["theory_u_mean"], "static theory") if m.get("theory_u_mean") is not None
+                      else (m["estimate_u_mean"], "1D estimate"))
+    ax.axhline(ref, color="k", ls="--", lw=1, label=f"{ref_label} {ref:.4g} {unit}")
     if m.get("u_mean") is not None:
         ax.axhline(m["u_mean"], color="C3", ls=":", lw=1.2, label=f"time mean {m['u_mean']:.4g} {unit}")
     f0 = m.get("f0")
     ax.set_title(f"free-end {m.get('response', 'response')} along the load" +
-                 (f" (f0 = {f0:.5g} Hz, theory {m['theory_f0']:.5g} Hz)" if f0 else ""), fontsize=10)
+                 (f" (f0 = {f0:.5g} Hz" + (f", theory {m['theory_f0']:.5g} Hz)" if m.get("theory_f0") else ")")
+                  if f0 else ""), fontsize=10)
     ax.set_xlabel(f"time [{tunit}]")
     ax.set_ylabel(f"{m.get('response', 'response')} [{unit}]")
     ax.grid(alpha=0.3)
