@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg as sla
-import scipy.sparse as sp
-from scipy.sparse.linalg import eigsh, spsolve
+from scipy.sparse.linalg import spsolve
 
+from cnem_solver.eigen import q1_free_cube  # the eigen study's Q1 reference (same E, nu, rho)
 from common.errors import SolverError
 from common.numerics.nn3d import Triangulation, jitter_nodes
 from common.numerics.scni import lumped_mass, scni, smoothed_gradient, stiffness
@@ -178,50 +178,10 @@ def test_linear_shape_option(cube5):
     assert np.max(np.abs(np.stack([ni.volumes @ g for g in ni.G], axis=1)[~bnd])) < 1e-15
 
 
-def _q1_free_cube(ne: int, k: int = 8) -> np.ndarray:
-    """Lowest k eigenvalues of the free unit cube, trilinear hexahedra, consistent mass."""
-    lam = E * NU / ((1 + NU) * (1 - 2 * NU))
-    mu = E / (2 * (1 + NU))
-    D = np.zeros((6, 6))
-    D[:3, :3] = lam
-    D[range(3), range(3)] += 2 * mu
-    D[range(3, 6), range(3, 6)] = mu
-    h = 1.0 / ne
-    corners = np.array([[i, j, k_] for k_ in (0, 1) for j in (0, 1) for i in (0, 1)], float)
-    Ke, Me = np.zeros((24, 24)), np.zeros((24, 24))
-    gp = 0.5 + np.array([-0.5, 0.5]) / np.sqrt(3.0)
-    for xi in np.array(np.meshgrid(gp, gp, gp)).reshape(3, -1).T:
-        f = np.where(corners == 1, xi, 1 - xi)
-        N = f.prod(axis=1)
-        dN = np.empty((8, 3))
-        for d in range(3):
-            g = f.copy()
-            g[:, d] = np.where(corners[:, d] == 1, 1.0, -1.0)
-            dN[:, d] = g.prod(axis=1) / h
-        B = np.zeros((6, 24))
-        for a in range(8):
-            B[0, 3 * a], B[1, 3 * a + 1], B[2, 3 * a + 2] = dN[a]
-            B[3, 3 * a + 1], B[3, 3 * a + 2] = dN[a, 2], dN[a, 1]
-            B[4, 3 * a], B[4, 3 * a + 2] = dN[a, 2], dN[a, 0]
-            B[5, 3 * a], B[5, 3 * a + 1] = dN[a, 1], dN[a, 0]
-        Nm = np.kron(N[None, :], np.eye(3))
-        Ke += h**3 / 8 * B.T @ D @ B
-        Me += h**3 / 8 * RHO * Nm.T @ Nm
-    nn = ne + 1
-    i, j, l = (a.ravel() for a in np.meshgrid(*[np.arange(ne)] * 3, indexing="ij"))
-    conn = np.stack([(i + c[0]) + nn * ((j + c[1]) + nn * (l + c[2])) for c in corners.astype(int)], axis=1)
-    dof = (3 * conn[:, :, None] + np.arange(3)).reshape(-1, 24)
-    r, c = np.repeat(dof, 24, axis=1).ravel(), np.tile(dof, (1, 24)).ravel()
-    n = 3 * nn**3
-    Kg = sp.csr_matrix((np.tile(Ke.ravel(), len(conn)), (r, c)), shape=(n, n))
-    Mg = sp.csr_matrix((np.tile(Me.ravel(), len(conn)), (r, c)), shape=(n, n))
-    return np.sort(eigsh(Kg, k=k, M=Mg, sigma=-0.5, which="LM", return_eigenvectors=False))
-
-
 @pytest.mark.slow
 def test_reference_eigenvalue_q1_fe():
     """Recompute LAMBDA1_REF: Q1 FE on 12^3 and 16^3 elements, Richardson in h^2 (~10 s)."""
-    l12, l16 = _q1_free_cube(12)[6], _q1_free_cube(16)[6]
+    l12, l16 = q1_free_cube(12, k=8)[6], q1_free_cube(16, k=8)[6]
     extrap = (16**2 * l16 - 12**2 * l12) / (16**2 - 12**2)
     report(f"Q1 FE: {l12:.5f} (12^3), {l16:.5f} (16^3), extrapolated {extrap:.5f}")
     assert abs(extrap - LAMBDA1_REF) < 2e-3
