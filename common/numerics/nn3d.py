@@ -1,4 +1,4 @@
-"""Laplace (non-Sibsonian) natural-neighbour shape functions in 3D.
+"""Laplace (non-Sibsonian) natural-neighbour shape functions in 3D, and Sibson's.
 
 The interpolation of the CNEM solver, of the interface's mediator space and of
 the particle-centre interpolant (paper section 3.2.2, eqs. 70-72; PHYSICS.md
@@ -48,6 +48,22 @@ by O(h^2 u'') against the interior). Both reproduce linear fields exactly on
 the face, which is what the nodal integration needs. Nearly-but-not-exactly
 coplanar hull nodes make each hull triangle its own patch (barycentric); keep
 grid faces exactly planar (:func:`jitter_nodes` does).
+
+Sibson coordinates (``shape="sibson"``) instead weigh each neighbour by the volume
+V_J that p's cell takes from J's old cell, phi_J = V_J / sum_K V_K, taken from the same
+cavity (:func:`_sibson_interior`): by the divergence theorem about p,
+V_J = s_J h_J / 6 + sum_K A_JK (h_K^2 - h_J^2) / (6 |x_K - x_J|), with A_JK the area of the
+part of the old Voronoi facet of edge JK inside the new cell (circumcentres of the cavity
+tetrahedra around JK, closed by those of p with the cavity-boundary faces at its ends).
+The antisymmetric edge terms cancel in the sum (sum_K V_K is the new cell's volume) and
+close each stolen region exactly, which gives linear reproduction, also in the
+constrained cavity of a carved domain; dV_J/dp = s_J (facet centroid - p) / h_J gives the
+gradients. Node and boundary rows are the ones above for both shapes, as is the
+folded-cell fallback. Unlike Laplace, the 3D Sibson functions do not tend to the 2D Sibson
+coordinates of a plane boundary face (the far part of the cell averages 2D power cells):
+measured on a jittered grid, a jump of up to 0.02 at the ``tol_boundary`` layer (C0 lost
+there only). Cost: ~18 us per point and thread (Laplace ~13 us); reference by explicit
+half-space clipping (:func:`sibson_volumes_reference`, interior points, convex domains).
 
 Gradients (``gradient=True``) are analytic for interior points: with M the
 3x3 matrix of rows (x_a - p) for a cavity-boundary triangle (a, b, c), its
@@ -930,11 +946,322 @@ def _laplace_interior(p, t0, X, tets, nbr, blocked, cc, r2, want_grad, out_idx, 
     return nn
 
 
+# local edges of a tetrahedron and the edge id of a pair of local vertices
+_EDGE_LOCAL = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
+_EDGE_ID = np.array([[-1, 0, 1, 2], [0, -1, 3, 4], [1, 3, -1, 5], [2, 4, 5, -1]], dtype=np.int64)
+
+
+@numba.njit(**_JIT)
+def _sibson_interior(p, t0, X, tets, nbr, blocked, cc, r2, want_grad, normalise, out_idx, out_val, out_grad):
+    """Sibson shape functions (and gradients) at an interior point ``p`` in tetrahedron ``t0``.
+
+    Same cavity and cell as :func:`_laplace_interior`. The volume V_J that p's new cell takes
+    from node J's old cell is, by the divergence theorem with p as origin,
+
+        V_J = s_J h_J / 6 + sum_K A_JK (h_K^2 - h_J^2) / (6 L_JK),
+
+    s_J the (Laplace) facet area, h_J = |x_J - p|, and A_JK the area of the part of the old
+    Voronoi facet of the edge JK inside the new cell (L_JK = |x_K - x_J|), for every edge JK
+    of a cavity tetrahedron: the polygon of the circumcentres of the cavity tetrahedra around
+    JK, closed by the circumcentres of p with the two cavity-boundary faces at the ends (or
+    the full old facet if all tetrahedra around JK are in the cavity). The gradient is
+    dV_J/dp = s_J (centroid of J's facet - p) / h_J. With ``normalise`` False, ``out_val``
+    gets V_J (m^3) and ``out_grad`` dV_J/dp (m^2). Returns the neighbour count or an error code.
+    """
+    px, py, pz = p[0], p[1], p[2]
+    cav = np.empty(_CAP_CAV, np.int64)
+    seen = np.empty(_CAP_SEEN, np.int64)
+    cav[0] = t0
+    seen[0] = t0
+    ncav = 1
+    nseen = 1
+    head = 0
+    while head < ncav:
+        t = cav[head]
+        head += 1
+        for k in range(4):
+            if blocked[t, k]:
+                continue
+            u = nbr[t, k]
+            dup = False
+            for i in range(nseen):
+                if seen[i] == u:
+                    dup = True
+                    break
+            if dup:
+                continue
+            if nseen == _CAP_SEEN:
+                return _ERR_CAPACITY
+            seen[nseen] = u
+            nseen += 1
+            dx, dy, dz = px - cc[u, 0], py - cc[u, 1], pz - cc[u, 2]
+            if dx * dx + dy * dy + dz * dz < r2[u]:
+                if ncav == _CAP_CAV:
+                    return _ERR_CAPACITY
+                cav[ncav] = u
+                ncav += 1
+    # cavity-boundary triangles; cav_bt[i, k]: the triangle of face k of cavity tetrahedron i, or -1
+    bt = np.empty((_CAP_BT, 3), np.int64)
+    cav_bt = np.full((ncav, 4), -1, np.int64)
+    nbt = 0
+    for i in range(ncav):
+        t = cav[i]
+        for k in range(4):
+            interior = False
+            if not blocked[t, k]:
+                u = nbr[t, k]
+                for j in range(ncav):
+                    if cav[j] == u:
+                        interior = True
+                        break
+            if interior:
+                continue
+            if nbt == _CAP_BT:
+                return _ERR_CAPACITY
+            for m in range(3):
+                bt[nbt, m] = tets[t, _FACE_OUT[k, m]]
+            cav_bt[i, k] = nbt
+            nbt += 1
+    # circumcentres of (p, triangle), relative to p
+    V = np.empty((nbt, 3))
+    for i in range(nbt):
+        a, b, c = bt[i, 0], bt[i, 1], bt[i, 2]
+        ax, ay, az = X[a, 0] - px, X[a, 1] - py, X[a, 2] - pz
+        bx, by, bz = X[b, 0] - px, X[b, 1] - py, X[b, 2] - pz
+        cx, cy, cz = X[c, 0] - px, X[c, 1] - py, X[c, 2] - pz
+        bcx, bcy, bcz = by * cz - bz * cy, bz * cx - bx * cz, bx * cy - by * cx
+        cax, cay, caz = cy * az - cz * ay, cz * ax - cx * az, cx * ay - cy * ax
+        abx, aby, abz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        det = ax * bcx + ay * bcy + az * bcz
+        la = ax * ax + ay * ay + az * az
+        lb = bx * bx + by * by + bz * bz
+        lc = cx * cx + cy * cy + cz * cz
+        if abs(det) <= 1e-14 * math.sqrt(la * lb * lc):
+            return _ERR_DEGENERATE
+        V[i, 0] = (la * bcx + lb * cax + lc * abx) / (2.0 * det)
+        V[i, 1] = (la * bcy + lb * cay + lc * aby) / (2.0 * det)
+        V[i, 2] = (la * bcz + lb * caz + lc * abz) / (2.0 * det)
+    # natural neighbours: the vertices of the cavity-boundary triangles
+    cap = out_idx.shape[0]
+    nn = 0
+    for i in range(nbt):
+        for l in range(3):
+            v = bt[i, l]
+            new = True
+            for j in range(nn):
+                if out_idx[j] == v:
+                    new = False
+                    break
+            if new:
+                if nn == cap:
+                    return _ERR_CAPACITY
+                out_idx[nn] = v
+                nn += 1
+    # facet terms s_J h_J / 6 (the pyramid from p over J's new facet) and dV_J/dp
+    h2 = np.empty(nn)
+    fan = np.empty(_CAP_FAN, np.int64)
+    fa = np.empty(_CAP_FAN, np.int64)
+    fb = np.empty(_CAP_FAN, np.int64)
+    nxt = np.empty(_CAP_FAN, np.int64)
+    for j in range(nn):
+        J = out_idx[j]
+        hx, hy, hz = X[J, 0] - px, X[J, 1] - py, X[J, 2] - pz
+        h2[j] = hx * hx + hy * hy + hz * hz
+        hJ = math.sqrt(h2[j])
+        nx, ny, nz = hx / hJ, hy / hJ, hz / hJ
+        m = 0
+        for i in range(nbt):
+            for r in range(3):
+                if bt[i, r] == J:
+                    if m == _CAP_FAN:
+                        return _ERR_CAPACITY
+                    fan[m] = i
+                    fa[m] = bt[i, (r + 1) % 3]
+                    fb[m] = bt[i, (r + 2) % 3]
+                    m += 1
+        for q in range(m):
+            cnt = 0
+            for q2 in range(m):
+                if fa[q2] == fb[q]:
+                    nxt[q] = q2
+                    cnt += 1
+            if cnt != 1:
+                return _ERR_DEGENERATE
+        mx = 0.0
+        my = 0.0
+        mz = 0.0
+        for q in range(m):
+            mx += V[fan[q], 0]
+            my += V[fan[q], 1]
+            mz += V[fan[q], 2]
+        mx /= m
+        my /= m
+        mz /= m
+        s = 0.0
+        g0 = 0.0
+        g1 = 0.0
+        g2 = 0.0
+        for q in range(m):
+            i1 = fan[q]
+            i2 = fan[nxt[q]]
+            ux, uy, uz = V[i1, 0] - mx, V[i1, 1] - my, V[i1, 2] - mz
+            wx, wy, wz = V[i2, 0] - mx, V[i2, 1] - my, V[i2, 2] - mz
+            a2 = nx * (uy * wz - uz * wy) + ny * (uz * wx - ux * wz) + nz * (ux * wy - uy * wx)
+            s += a2
+            if want_grad:
+                # first moment of the facet about p: (twice the triangle area) x its centroid
+                g0 += a2 * (mx + V[i1, 0] + V[i2, 0])
+                g1 += a2 * (my + V[i1, 1] + V[i2, 1])
+                g2 += a2 * (mz + V[i1, 2] + V[i2, 2])
+        s *= 0.5
+        out_val[j] = s * hJ / 6.0
+        if want_grad:
+            out_grad[j, 0] = g0 / (6.0 * hJ)
+            out_grad[j, 1] = g1 / (6.0 * hJ)
+            out_grad[j, 2] = g2 / (6.0 * hJ)
+    # old-facet terms, edge by edge: walk around each edge JK of a cavity tetrahedron once
+    done = np.zeros((ncav, 6), np.bool_)
+    for i0 in range(ncav):
+        t = cav[i0]
+        for e in range(6):
+            if done[i0, e]:
+                continue
+            done[i0, e] = True
+            J = tets[t, _EDGE_LOCAL[e, 0]]
+            K = tets[t, _EDGE_LOCAL[e, 1]]
+            A = -1
+            B = -1
+            for l in range(4):
+                v = tets[t, l]
+                if v != J and v != K:
+                    if A < 0:
+                        A = v
+                    else:
+                        B = v
+            ex, ey, ez = X[K, 0] - X[J, 0], X[K, 1] - X[J, 1], X[K, 2] - X[J, 2]
+            L = math.sqrt(ex * ex + ey * ey + ez * ez)
+            ex /= L
+            ey /= L
+            ez /= L
+            # crossing the face (J, K, A) turns from B towards A: counter-clockwise about e if > 0
+            bx, by, bz = X[B, 0] - X[J, 0], X[B, 1] - X[J, 1], X[B, 2] - X[J, 2]
+            ax, ay, az = X[A, 0] - X[J, 0], X[A, 1] - X[J, 1], X[A, 2] - X[J, 2]
+            sgn = 1.0 if ex * (by * az - bz * ay) + ey * (bz * ax - bx * az) + ez * (bx * ay - by * ax) > 0 \
+                else -1.0
+            c0x, c0y, c0z = cc[t, 0] - px, cc[t, 1] - py, cc[t, 2] - pz
+            acc = 0.0                     # e . sum of v_i x v_(i+1) over the polygon
+            gend = -1
+            gstart = -1
+            for direction in range(2):
+                if direction == 0:
+                    a_, b_ = A, B         # cross the face opposite b_ (it contains J, K, a_)
+                else:
+                    if gend < 0:          # closed: all tetrahedra around JK are in the cavity
+                        break
+                    a_, b_ = B, A
+                ci = i0
+                qx, qy, qz = c0x, c0y, c0z
+                while True:
+                    tc = cav[ci]
+                    kb = 0
+                    while tets[tc, kb] != b_:
+                        kb += 1
+                    f = cav_bt[ci, kb]
+                    cu = -1
+                    u = -1
+                    if f >= 0:            # a cavity-boundary face: the polygon ends at its new centre
+                        rx, ry, rz = V[f, 0], V[f, 1], V[f, 2]
+                        if direction == 0:
+                            gend = f
+                        else:
+                            gstart = f
+                    else:
+                        u = nbr[tc, kb]
+                        for j in range(ncav):
+                            if cav[j] == u:
+                                cu = j
+                                break
+                        if cu == i0:      # back at the start
+                            rx, ry, rz = c0x, c0y, c0z
+                        else:
+                            rx, ry, rz = cc[u, 0] - px, cc[u, 1] - py, cc[u, 2] - pz
+                    tri3 = ex * (qy * rz - qz * ry) + ey * (qz * rx - qx * rz) + ez * (qx * ry - qy * rx)
+                    acc += tri3 if direction == 0 else -tri3
+                    if f >= 0 or cu == i0:
+                        break
+                    # step into u: its other vertex C replaces b_, the face opposite a_ is next
+                    lj = -1
+                    lk = -1
+                    C = -1
+                    for l in range(4):
+                        v = tets[u, l]
+                        if v == J:
+                            lj = l
+                        elif v == K:
+                            lk = l
+                        elif v != a_:
+                            C = v
+                    if lj < 0 or lk < 0 or C < 0:
+                        return _ERR_DEGENERATE
+                    if done[cu, _EDGE_ID[lj, lk]] and direction == 0:
+                        return _ERR_DEGENERATE
+                    done[cu, _EDGE_ID[lj, lk]] = True
+                    b_ = a_
+                    a_ = C
+                    ci = cu
+                    qx, qy, qz = rx, ry, rz
+            if gend >= 0:                 # the new-cell edge between the two ends
+                acc += (ex * (V[gend, 1] * V[gstart, 2] - V[gend, 2] * V[gstart, 1])
+                        + ey * (V[gend, 2] * V[gstart, 0] - V[gend, 0] * V[gstart, 2])
+                        + ez * (V[gend, 0] * V[gstart, 1] - V[gend, 1] * V[gstart, 0]))
+            area = 0.5 * sgn * acc
+            jl = -1
+            kl = -1
+            for j in range(nn):
+                if out_idx[j] == J:
+                    jl = j
+                elif out_idx[j] == K:
+                    kl = j
+            if jl < 0 or kl < 0:          # a cavity vertex off the cavity surface
+                return _ERR_DEGENERATE
+            w = area * (h2[kl] - h2[jl]) / (6.0 * L)
+            out_val[jl] += w
+            out_val[kl] -= w
+    if not normalise:
+        return nn
+    W = 0.0
+    gW0 = 0.0
+    gW1 = 0.0
+    gW2 = 0.0
+    for j in range(nn):
+        W += out_val[j]
+        if want_grad:
+            gW0 += out_grad[j, 0]
+            gW1 += out_grad[j, 1]
+            gW2 += out_grad[j, 2]
+    if not W > 0.0:
+        return _ERR_FOLDED
+    for j in range(nn):
+        if out_val[j] < -_FOLD_TOL * W:
+            return _ERR_FOLDED
+    for j in range(nn):
+        out_val[j] /= W
+        if want_grad:
+            out_grad[j, 0] = (out_grad[j, 0] - out_val[j] * gW0) / W
+            out_grad[j, 1] = (out_grad[j, 1] - out_val[j] * gW1) / W
+            out_grad[j, 2] = (out_grad[j, 2] - out_val[j] * gW2) / W
+    return nn
+
+
 @numba.njit(**_JIT)
 def _eval_point(p, t_start, X, tets, nbr, blocked, fn, fo, cc, r2, vf_ptr, vf_idx, hf_nodes, hf_nrm,
                 hf_q, hf_cc2, hf_r2, hf_nbr, hf_border, hf_patch, frames,
-                h, tol_node, tol_bnd, linear, want_grad, out_idx, out_val, out_grad):
-    """Shape functions at one point: locate, then node / boundary / interior. Returns (count, kind)."""
+                h, tol_node, tol_bnd, linear, sibson, want_grad, out_idx, out_val, out_grad):
+    """Shape functions at one point: locate, then node / boundary / interior. Returns (count, kind).
+
+    ``sibson`` selects the interior functions (Sibson, else Laplace); node and boundary rows
+    do not depend on it.
+    """
     t, dout = _locate(p, t_start, nbr, fn, fo, _LOCATE_TOL * h, 100000)
     if t < 0:
         t, dout = _locate_brute(p, fn, fo)
@@ -983,7 +1310,10 @@ def _eval_point(p, t_start, X, tets, nbr, blocked, fn, fo, cc, r2, vf_ptr, vf_id
                 out_idx[0] = v
                 out_val[0] = 1.0
                 return 1, KIND_NODE
-    c = _laplace_interior(p, t, X, tets, nbr, blocked, cc, r2, want_grad, out_idx, out_val, out_grad)
+    if sibson:
+        c = _sibson_interior(p, t, X, tets, nbr, blocked, cc, r2, want_grad, True, out_idx, out_val, out_grad)
+    else:
+        c = _laplace_interior(p, t, X, tets, nbr, blocked, cc, r2, want_grad, out_idx, out_val, out_grad)
     if c != _ERR_FOLDED:
         return c, KIND_INTERIOR
     # folded cell: the linear (barycentric) functions of the tetrahedron, lambda_k = d_k(p) / d_k(x_k)
@@ -1006,7 +1336,7 @@ def _eval_point(p, t_start, X, tets, nbr, blocked, fn, fo, cc, r2, vf_ptr, vf_id
 @numba.njit(**_JIT)
 def _eval_batch(P, T0, X, tets, nbr, blocked, fn, fo, cc, r2, vf_ptr, vf_idx, hf_nodes, hf_nrm,
                 hf_q, hf_cc2, hf_r2, hf_nbr, hf_border, hf_patch, frames,
-                h, tol_node, tol_bnd, linear, want_grad, cap):
+                h, tol_node, tol_bnd, linear, sibson, want_grad, cap):
     """:func:`_eval_point` over the rows of ``P`` (serial; the wrapper runs chunks in threads, nogil)."""
     n = P.shape[0]
     cnt = np.zeros(n, np.int64)
@@ -1017,7 +1347,7 @@ def _eval_batch(P, T0, X, tets, nbr, blocked, fn, fo, cc, r2, vf_ptr, vf_idx, hf
     for i in range(n):
         c, k = _eval_point(P[i], T0[i], X, tets, nbr, blocked, fn, fo, cc, r2, vf_ptr, vf_idx,
                            hf_nodes, hf_nrm, hf_q, hf_cc2, hf_r2, hf_nbr, hf_border, hf_patch, frames,
-                           h, tol_node, tol_bnd, linear, want_grad, idx[i], val[i], grd[i])
+                           h, tol_node, tol_bnd, linear, sibson, want_grad, idx[i], val[i], grd[i])
         cnt[i] = c
         kind[i] = k
     return cnt, kind, idx, val, grd
@@ -1060,8 +1390,8 @@ class ShapeFunctions:
 def laplace_shape_functions(tri: Triangulation, points: np.ndarray, *, start_tets: np.ndarray | None = None,
                             gradient: bool = False, boundary: str = "sibson", tol_node: float = 1e-10,
                             tol_boundary: float = 1e-8, capacity: int = 128,
-                            threads: int | None = None) -> ShapeFunctions:
-    """Laplace shape functions of ``tri``'s nodes at ``points`` (m, 3), m.
+                            threads: int | None = None, shape: str = "laplace") -> ShapeFunctions:
+    """Laplace (or Sibson) shape functions of ``tri``'s nodes at ``points`` (m, 3), m.
 
     Parameters
     ----------
@@ -1079,12 +1409,19 @@ def laplace_shape_functions(tri: Triangulation, points: np.ndarray, *, start_tet
         Maximum natural neighbours per point.
     threads : int, optional
         Worker threads over chunks of points (default ``numba.get_num_threads()``).
+    shape : {"laplace", "sibson"}
+        Interior functions: Laplace (facet area / distance) or Sibson (stolen volume, see
+        :func:`_sibson_interior`). Node, boundary (``boundary``) and folded-cell
+        (``KIND_CORNER``) rows are the same for both; on a carved domain the Sibson volumes
+        are taken in the same constrained cavity as the Laplace facets.
 
     Raises :class:`~common.errors.SolverError` for points outside the hull by more than
     ``tol_boundary * h`` or a cavity beyond the work-array capacities.
     """
     if boundary not in ("sibson", "linear"):
         raise SolverError(f"boundary must be 'sibson' or 'linear', got {boundary!r}")
+    if shape not in ("laplace", "sibson"):
+        raise SolverError(f"shape must be 'laplace' or 'sibson', got {shape!r}")
     pts = np.ascontiguousarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise SolverError(f"points must have shape (m, 3), got {pts.shape}")
@@ -1096,10 +1433,11 @@ def laplace_shape_functions(tri: Triangulation, points: np.ndarray, *, start_tet
         raise SolverError("start_tets must be (m,) valid tetrahedron indices")
     args = tri.kernel_args()
     linear = boundary == "linear"
+    sibson = shape == "sibson"
 
     def run(lo: int, hi: int):
         cnt, kind, idx, val, grd = _eval_batch(pts[lo:hi], t0[lo:hi], *args, tri.h, tol_node, tol_boundary,
-                                               linear, gradient, capacity)
+                                               linear, sibson, gradient, capacity)
         mask = np.arange(capacity)[None, :] < cnt[:, None]
         return cnt, kind, idx[mask], val[mask], (grd[mask] if gradient else None)
 
@@ -1281,3 +1619,58 @@ def _reference_boundary(tri, p, f, boundary, tol_node, tol_boundary):
     areas = np.array(areas)
     keep = areas > 1e-14 * areas.sum()
     return pn[keep], areas[keep] / areas[keep].sum(), KIND_FACE
+
+
+def sibson_volumes_reference(tri: Triangulation, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Sibson volumes at an interior point ``p`` (3,) of a convex ``tri``, by explicit clipping (tests).
+
+    Independent of the tetrahedralisation: p's cell in the Voronoi diagram of the nodes and
+    p is the intersection of the half-spaces closer to p than to each node (scipy
+    ``HalfspaceIntersection``); the part of it in node J's old cell adds the half-spaces
+    closer to J than to each other node (interior point: the Chebyshev centre, by a linear
+    programme). Only nodes within 2 R + d of p can matter (R: the cell's radius about p, d:
+    the distance to the nearest node). Returns ``(nodes, V, V_cell)``: nodes sorted, the
+    volumes V_J > 0 (m^3) they give up and the new cell's volume (m^3).
+    """
+    from scipy.optimize import linprog
+    from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+    x, h = tri.x, tri.h
+    p = np.asarray(p, dtype=float)
+    if not np.array_equal(tri.blocked, tri.neighbours < 0):
+        raise SolverError("reference: convex triangulations (no constraint faces) only")
+    depth = np.min(tri.hull_normals @ p - np.einsum("ij,ij->i", tri.hull_normals, x[tri.hull_faces[:, 0]]))
+    if not depth < -1e-6 * h:
+        raise SolverError(f"reference: p = {p.tolist()} m is not inside the hull")
+
+    def bisectors(c, others):
+        """Half-spaces [a, -b] (scipy's a . y + off <= 0) closer to c than to each of ``others``."""
+        a = others - c
+        return np.hstack([a, -0.5 * ((others**2).sum(1) - c @ c)[:, None]])
+
+    def volume(hs):
+        A, b = hs[:, :3], -hs[:, 3]
+        nrm = np.linalg.norm(A, axis=1)
+        lp = linprog(np.array([0, 0, 0, -1.0]), A_ub=np.hstack([A, nrm[:, None]]), b_ub=b,
+                     bounds=[(None, None)] * 3 + [(0, h)], method="highs")
+        if lp.status != 0 or lp.x[3] <= 1e-9 * h:
+            return 0.0
+        return ConvexHull(HalfspaceIntersection(hs, lp.x[:3]).intersections).volume
+
+    cell = HalfspaceIntersection(bisectors(p, x), p.copy()).intersections
+    d = np.linalg.norm(x - p, axis=1)
+    R = np.linalg.norm(cell - p, axis=1).max()
+    cand = np.nonzero(d <= 2 * R + d.min() + 1e-9 * h)[0]
+    new = bisectors(p, x[cand])
+    V = np.array([volume(np.vstack([new, bisectors(x[J], x[cand[cand != J]])])) for J in cand])
+    keep = V > 0
+    return cand[keep], V[keep], ConvexHull(cell).volume
+
+
+def sibson_reference(tri: Triangulation, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Sibson shape functions at an interior point ``p`` (3,) from :func:`sibson_volumes_reference`.
+
+    Returns ``(nodes, phi, kind)`` like :func:`laplace_reference` (kind KIND_INTERIOR).
+    """
+    nodes, V, _ = sibson_volumes_reference(tri, p)
+    return nodes, V / V.sum(), KIND_INTERIOR
