@@ -38,12 +38,14 @@ log = logging.getLogger(__name__)
 
 SPEED_SCENE = "validation-tension"
 # (label, overrides) of the coupled settings; the references are added in front
+LEAD_3R = "regions.dem_lead=3R"  # replaced by three mean radii of the run (the advisor's lead)
 COUPLED_SETTINGS = (
     ("coupled, DEM on 1/5 (paper: L_B 10 mm, h_B 5 mm)", ["regions.dem_start=80mm", "coupling.L_B=10mm",
                                                           "coupling.h_B=5mm"]),
+    ("coupled, DEM on 1/5, lead 3 R", ["regions.dem_start=80mm", "coupling.L_B=10mm", "coupling.h_B=5mm",
+                                       LEAD_3R]),
     ("coupled, DEM on 1/5, h_B 2.5 mm", ["regions.dem_start=80mm", "coupling.L_B=10mm", "coupling.h_B=2.5mm"]),
-    ("coupled, DEM on 1/5, L_B 5 mm", ["regions.dem_start=80mm", "coupling.L_B=5mm", "coupling.h_B=2.5mm"]),
-    ("coupled, DEM on 1/10, L_B 5 mm", ["regions.dem_start=90mm", "coupling.L_B=5mm", "coupling.h_B=2.5mm"]),
+    ("coupled, DEM on 3/25, L_B 8 mm", ["regions.dem_start=88mm", "coupling.L_B=8mm", "coupling.h_B=4mm"]),
     ("coupled, DEM on 2/5, L_B 10 mm", ["regions.dem_start=60mm", "coupling.L_B=10mm", "coupling.h_B=5mm"]),
 )
 
@@ -142,7 +144,9 @@ class SpeedRow:
 def speed_accuracy_runs(radius: str | None) -> list[tuple[str, list[str]]]:
     base = [f"dem.mean_radius={radius}"] if radius else []
     runs = [("full DEM", base + ["model=dem"]), ("full CNEM", base + ["model=cnem"])]
-    runs += [(label, base + ["model=coupled"] + ov) for label, ov in COUPLED_SETTINGS]
+    lead = f"regions.dem_lead={3 * load_scene(SPEED_SCENE, base).dem.mean_radius!r}"
+    runs += [(label, base + ["model=coupled"] + [lead if o == LEAD_3R else o for o in ov])
+             for label, ov in COUPLED_SETTINGS]
     return runs
 
 
@@ -232,16 +236,17 @@ def plot_speed_accuracy(rows: list[SpeedRow], path: Path, scene_name: str) -> Pa
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(8.5, 5.5))
+    fig = Figure(figsize=(10, 6.5))
     FigureCanvasAgg(fig)
     ax = fig.subplots()
     floor = 1e-4  # the full-DEM reference has zero error: drawn on the floor of the log axis
     x = [r.wall_s for r in rows]
     y = [max(r.rel_l2, floor) for r in rows]
     colours = {"dem": "C0", "cnem": "C1", "coupled": "C2"}
-    for r, xi, yi in zip(rows, x, y):
-        ax.scatter([xi], [yi], color=colours.get(r.model, "k"), s=40, zorder=3)
-        ax.annotate(r.label, (xi, yi), textcoords="offset points", xytext=(6, 4), fontsize=7)
+    for k, (r, xi, yi) in enumerate(zip(rows, x, y), start=1):  # numbered points, labels in the legend
+        ax.scatter([xi], [yi], color=colours.get(r.model, "k"), s=40, zorder=3,
+                   label=f"{k}: {r.label} ({xi:.1f} s, {100 * r.rel_l2:.2f} %)")
+        ax.annotate(str(k), (xi, yi), textcoords="offset points", xytext=(5, 5 if k % 2 else -11), fontsize=8)
     front = pareto_front(x, y)
     ax.step([x[i] for i in front], [y[i] for i in front], where="post", color="k", lw=1, ls="--",
             label="Pareto front")
@@ -252,7 +257,7 @@ def plot_speed_accuracy(rows: list[SpeedRow], path: Path, scene_name: str) -> Pa
     ax.set_ylabel("relative L2 error of the free-end history vs full DEM")
     ax.set_title(f"speed against accuracy: {scene_name} (full DEM drawn at {floor:g})", fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="center left")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     return path
