@@ -142,17 +142,19 @@ class Coupler:
         """Constraint residual per mediator node, as a velocity (m/s): (C_C v_C - c_D v_D)_k / int psi_k."""
         return (self.C_C @ v_c - self.c_D @ v_d) / self.volumes
 
-    def solve(self, v_c: np.ndarray, v_d: np.ndarray) -> dict:
+    def solve(self, v_c: np.ndarray, v_d: np.ndarray, residual: bool = True) -> dict:
         """One step's correction from predicted velocities (nb,) m/s.
 
         Returns g_cnem, g_dem (m/s^2), lambda (N/m^... per mediator node), and the
-        velocity residual (m/s) before and after the correction.
+        velocity residual (m/s) before and after the correction (after: None unless
+        ``residual``; the process asks for it on the steps it records).
         """
         r = self.C_C @ v_c - self.c_D @ v_d
         lam = self._lu.solve(r)
         g_c = -self.Minv_C * (self.C_C.T @ lam)
         g_d = self.minv_D * (self.c_D.T @ lam)
-        after = self.residual(v_c + 0.5 * self.dt * g_c, v_d + 0.5 * self.dt * g_d)
+        after = None
+        if residual:
+            after = float(np.max(np.abs(self.residual(v_c + 0.5 * self.dt * g_c, v_d + 0.5 * self.dt * g_d))))
         return {"g_cnem": g_c, "g_dem": g_d, "lambda": lam,
-                "residual_before": float(np.max(np.abs(r / self.volumes))),
-                "residual": float(np.max(np.abs(after)))}
+                "residual_before": float(np.max(np.abs(r / self.volumes))), "residual": after}

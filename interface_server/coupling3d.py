@@ -585,11 +585,12 @@ class Coupler3D:
         (C_C v_C - c_D v_D)_k / int psi_k."""
         return self._project(self._check("cnem", v_c), self._check("dem", v_d)) / self.volumes[:, None]
 
-    def solve(self, v_c: np.ndarray, v_d: np.ndarray) -> dict:
+    def solve(self, v_c: np.ndarray, v_d: np.ndarray, residual: bool = True) -> dict:
         """One step's correction from predicted velocities (n_C, 3), (n_D, 3) m/s.
 
         Returns g_cnem (n_C, 3), g_dem (n_D, 3) in m/s^2, lambda (n_B, 3) in N/m^3, and the
-        largest velocity residual (m/s) before and after the correction v + dt/2 g.
+        largest velocity residual (m/s) before and after the correction v + dt/2 g (after:
+        None unless ``residual``; its product with A costs as much as the solve itself).
         """
         v_c, v_d = self._check("cnem", v_c), self._check("dem", v_d)
         r = self._project(v_c, v_d)
@@ -598,18 +599,20 @@ class Coupler3D:
             g_c = self._G_C @ lam
             g_d = self._G_D @ lam
             # C_C (v_C + dt/2 g_C) - c_D (v_D + dt/2 g_D) = r - A lambda: one n_B x n_B product
-            after = (r - self._A_solve @ lam) / self.volumes[:, None]
+            after = (float(np.max(np.abs((r - self._A_solve @ lam) / self.volumes[:, None])))
+                     if residual else None)
             return {"g_cnem": g_c, "g_dem": g_d, "lambda": lam,
-                    "residual_before": float(np.max(np.abs(r / self.volumes[:, None]))),
-                    "residual": float(np.max(np.abs(after)))}
+                    "residual_before": float(np.max(np.abs(r / self.volumes[:, None]))), "residual": after}
         else:
             lam = self._lu.solve(r.ravel()).reshape(-1, 3)
             g_c = -self.Minv_C[:, None] * (self.C_C.T @ lam.ravel()).reshape(-1, 3)
             g_d = self.minv_D[:, None] * (self.c_D.T @ lam.ravel()).reshape(-1, 3)
-        after = self._project(v_c + 0.5 * self.dt * g_c, v_d + 0.5 * self.dt * g_d) / self.volumes[:, None]
+        after = None
+        if residual:
+            after = float(np.max(np.abs(self._project(v_c + 0.5 * self.dt * g_c, v_d + 0.5 * self.dt * g_d)
+                                        / self.volumes[:, None])))
         return {"g_cnem": g_c, "g_dem": g_d, "lambda": lam,
-                "residual_before": float(np.max(np.abs(r / self.volumes[:, None]))),
-                "residual": float(np.max(np.abs(after)))}
+                "residual_before": float(np.max(np.abs(r / self.volumes[:, None]))), "residual": after}
 
 
 def sparse_condition(A: sp.spmatrix, *, rtol: float = 1e-10) -> float:

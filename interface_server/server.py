@@ -140,16 +140,17 @@ def main(args: ParticipantArgs) -> None:
                     msg = P.expect(msg, ("step",), role)
                     v[role] = P.check_vector(msg, "v", n, shapes[role], role)
                 clock.lap("wait")
+                recorded = n % scene.outputs.interval == 0 or n == n_steps  # the residual after, only then
                 if scene.dim == 1:
-                    res = coupler.solve(v["cnem"][:, 0], v["dem"][:, 0])
+                    res = coupler.solve(v["cnem"][:, 0], v["dem"][:, 0], residual=recorded)
                 else:
-                    res = coupler.solve(v["cnem"], v["dem"])
+                    res = coupler.solve(v["cnem"], v["dem"], residual=recorded)
                 clock.lap("solve")
                 tr.publish(P.to_solver("cnem"), P.corr(n, res["g_cnem"].reshape(shapes["cnem"])))
                 tr.publish(P.to_solver("dem"), P.corr(n, res["g_dem"].reshape(shapes["dem"])))
                 clock.lap("publish")
                 t = n * dt
-                if n % scene.outputs.interval == 0 or n == n_steps:
+                if recorded:
                     out.append("time", t)
                     out.append("step", n)
                     out.append("residual", res["residual"])

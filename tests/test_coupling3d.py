@@ -173,6 +173,8 @@ def test_solve_enforces_constraint_and_momentum(sides, coupler, quadrature, h1):
     vc, vd = rng.standard_normal((cnem.ids.size, 3)), rng.standard_normal((dem.ids.size, 3))
     res = cp.solve(vc, vd)
     assert res["g_cnem"].shape == vc.shape and res["g_dem"].shape == vd.shape
+    quick = cp.solve(vc, vd, residual=False)  # the process's unrecorded steps: same corrections, no check
+    assert quick["residual"] is None and np.array_equal(quick["g_dem"], res["g_dem"])
     assert res["lambda"].shape == (cp.n_mediator, 3)
     ratio = res["residual"] / res["residual_before"]
     p = cnem.masses @ res["g_cnem"] + dem.masses @ res["g_dem"]
