@@ -20,6 +20,8 @@ definite and constant: it is factorised once.
 """
 from __future__ import annotations
 
+import math
+
 import logging
 from dataclasses import dataclass
 
@@ -50,14 +52,22 @@ def coupling_operator(psi: Interpolant1D, phi: Interpolant1D, q: np.ndarray, w: 
 
 
 def condition_number(A: sp.spmatrix) -> float:
-    """Cond(A) = ||A||_2 ||A^-1||_2 (paper eq. 77): dense SVD-free eigenvalues of the SPD matrix."""
+    """Cond(A) = ||A||_2 ||A^-1||_2 (paper eq. 77): dense SVD-free eigenvalues of the SPD matrix;
+    inf when A is singular to working precision (lambda_min <= 1e-14 lambda_max, a round-off
+    negative eigenvalue included), never a negative or meaningless ratio."""
     n = A.shape[0]
     if n <= 3000:
         ev = sla.eigvalsh(A.toarray())
-        return float(ev[-1] / ev[0])
-    lmax = spla.eigsh(A, k=1, which="LA", return_eigenvectors=False)[0]
-    lmin = spla.eigsh(A, k=1, sigma=0, which="LM", return_eigenvectors=False)[0]
-    return float(lmax / lmin)
+        lmax, lmin = float(ev[-1]), float(ev[0])
+    else:
+        lmax = float(spla.eigsh(A, k=1, which="LA", return_eigenvectors=False)[0])
+        try:
+            lmin = float(spla.eigsh(A, k=1, sigma=0, which="LM", return_eigenvectors=False)[0])
+        except (RuntimeError, spla.ArpackError, ValueError):  # exactly singular: the LU breaks down
+            return math.inf
+    if not lmax > 0 or lmin <= 1e-14 * lmax:
+        return math.inf
+    return lmax / lmin
 
 
 @dataclass

@@ -218,3 +218,17 @@ def test_uniform_velocity_zero_residual(scene_factory):
     assert max(run.residual) < 1e-12  # consistent: both sides carry the same field, nothing to correct
     v = run.series("dem", "checkpoints/velocity")
     assert np.allclose(v, 2.0, rtol=0, atol=1e-9)
+
+
+def test_condition_number_of_a_singular_matrix_is_inf():
+    """A semi-definite A (a constraint no dof can meet) gives Cond = inf, not a negative ratio."""
+    import math
+
+    import scipy.sparse as sp
+
+    from interface_server.coupling import condition_number
+
+    assert condition_number(sp.csr_matrix(np.diag([2.0, 1.0]))) == pytest.approx(2.0)
+    v = np.array([1.0, -1.0, 0.5])
+    singular = sp.csr_matrix(np.outer(v, v))  # rank 1: two directions unconstrained
+    assert math.isinf(condition_number(singular))
