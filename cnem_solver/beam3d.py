@@ -61,6 +61,7 @@ from common.io.scene import Scene
 from common.numerics.beam_theory import energy_scale, scene_theory
 from common.numerics.nn3d import Triangulation, carve
 from common.numerics.model1d import default_checkpoints
+from common.numerics.sampling import energy_sample
 from common.numerics.scni import NodalIntegration, _elastic, lame, lumped_mass, scni, stiffness
 from common.numerics.weights import continuum_weight
 from cnem_solver.nodes import NodeSet, NotchedBox, cylinder_nodes, notched_box_nodes
@@ -374,9 +375,7 @@ class CnemBeam3D:
             ke_n = 0.5 * np.sum(self.mass.reshape(-1, 3) * self.v * self.v, axis=1)
             z = self.in_zone
             overlap = float(ke_n[z].sum() + e_nodes[z].sum())
-        out = {"time": self.t, "step": self.step, "energy/kinetic": ke, "energy/internal": ie,
-               "energy/external_work": self.external_work, "energy/pure": ke + ie - overlap,
-               "energy/overlap": overlap, "checkpoints/velocity": vel, "checkpoints/displacement": disp}
+        out = energy_sample(self.t, self.step, ke, ie, self.external_work, overlap, vel, disp)
         if self.free_end:
             out.update(self.free_end_response())
         return out

@@ -29,6 +29,7 @@ from common.errors import SceneError
 from common.io.scene import Scene
 from common.numerics.beam_theory import energy_scale, scene_theory
 from common.numerics.model1d import default_checkpoints
+from common.numerics.sampling import energy_sample
 from dem_solver import integrator as vv
 from dem_solver.state import BondSet, ParticleState
 
@@ -200,9 +201,7 @@ class Beam3D:
         vel = np.array([s.v[m, 0].mean() for _, m, _ in self.checkpoints])
         disp = np.array([u[m, 0].mean() for _, m, _ in self.checkpoints])
         overlap = float(ke_p[self.in_zone].sum() + ie_b[self.bond_in_zone].sum())
-        out = {"time": self.t, "step": self.step, "energy/kinetic": ke, "energy/internal": ie,
-               "energy/external_work": self.external_work, "energy/pure": ke + ie - overlap,
-               "energy/overlap": overlap, "checkpoints/velocity": vel, "checkpoints/displacement": disp}
+        out = energy_sample(self.t, self.step, ke, ie, self.external_work, overlap, vel, disp)
         if self.free_end:
             out.update(self.free_end_response())
         return out

@@ -15,6 +15,7 @@ import numpy as np
 
 from common.errors import SceneError
 from common.io.scene import Scene
+from common.numerics.sampling import energy_sample
 from common.numerics.spring1d import Spring1D
 from common.numerics.weights import continuum_weight
 
@@ -151,14 +152,9 @@ class Model1D:
         ke = s.kinetic_per_node()
         ie = s.internal_per_spring()
         idx = np.array([c[1] for c in self.checkpoints], dtype=int)
-        out = {
-            "time": s.t, "step": s.step,
-            "energy/kinetic": float(ke.sum()), "energy/internal": float(ie.sum()),
-            "energy/external_work": s.external_work,
-            "energy/pure": float(ke[~self.node_overlap].sum() + ie[~self.spring_overlap].sum()),
-            "energy/overlap": float(ke[self.node_overlap].sum() + ie[self.spring_overlap].sum()),
-            "checkpoints/velocity": s.v[idx].copy(), "checkpoints/displacement": s.u[idx].copy(),
-        }
+        out = energy_sample(s.t, s.step, ke.sum(), ie.sum(), s.external_work,
+                            ke[self.node_overlap].sum() + ie[self.spring_overlap].sum(),
+                            s.v[idx].copy(), s.u[idx].copy())
         if self.free_end is not None:
             out["free_end/displacement"] = float(s.u[self.free_end])
         return out
