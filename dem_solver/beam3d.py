@@ -31,6 +31,7 @@ from common.numerics.beam_theory import energy_scale, scene_theory
 from common.numerics.model1d import default_checkpoints
 from common.numerics.sampling import energy_sample
 from dem_solver import integrator as vv
+from dem_solver.bonds import bonds_touching
 from dem_solver.state import BondSet, ParticleState
 
 log = logging.getLogger(__name__)
@@ -91,6 +92,8 @@ class Beam3D:
         if self.bond_in_zone is None:
             self.bond_in_zone = np.zeros(m, bool)
         self._dt_crit = None
+        self._split = None
+        self._pending = False
 
     @property
     def coupled(self) -> bool:
@@ -108,7 +111,7 @@ class Beam3D:
 
     def _f_ext(self, t: float) -> np.ndarray:
         f = np.zeros((self.state.n, 3))
-        f[self.loaded] = self._load_factor(t) * self.load_dir * self.w_particle[self.loaded, None]
+        f[self.loaded] = self._load_rows(t)
         return f
 
     @property
@@ -154,27 +157,49 @@ class Beam3D:
                                inertia=self.winertia, f_ext=self._f_ext(0.0), fixed=self.clamped)
         else:
             self.dyn = vv.init(self.state, self.bonds, f_ext=self._f_ext(0.0), fixed=self.clamped)
+        # Coupled: the step is split so that the bridge velocities leave before the rest of the bond
+        # forces are computed (predict / predict_rest); the bonds of the bridge particles go first.
+        self._split = None
+        if self.coupled and self.bridge.size and not self.dyn.field.parallel:
+            self._split = bonds_touching(self.bonds.pairs, self.bridge, self.state.n)
+
+    def _load_rows(self, t: float) -> np.ndarray:
+        """The (weighted) load on the loaded particles at time t, (k, 3) N (zero elsewhere)."""
+        return self._load_factor(t) * self.load_dir * self.w_particle[self.loaded, None]
 
     def predict(self) -> np.ndarray:
-        x_old = self.state.x.copy()
-        f_old = self.dyn.f_ext
+        """Steps 1-3; coupled: only as far as the bridge velocities (returned), the rest in predict_rest."""
+        rows = self.loaded
+        x_old = self.state.x[rows]
+        f_old = self.dyn.f_ext[rows]  # the load is zero outside the loaded rows
         self.t += self.dt
         self.step += 1
-        self.dyn.f_ext = self._f_ext(self.t)
-        v = vv.predict(self.state, self.dyn, self.dt)
-        du = self.state.x - x_old
-        self.external_work += float(0.5 * np.sum((f_old + self.dyn.f_ext) * du))
-        if self.coupled:
-            return v[self.bridge].copy()
+        f_new = self._load_rows(self.t)
+        self.dyn.f_ext[rows] = f_new
+        if self._split is not None:
+            v = vv.predict_begin(self.state, self.dyn, self.dt, self.bridge, self._split[0])
+            self._pending = True
+        else:
+            v = vv.predict(self.state, self.dyn, self.dt)
+            if self.coupled:
+                v = v[self.bridge].copy()
+        self.external_work += float(0.5 * np.sum((f_old + f_new) * (self.state.x[rows] - x_old)))
         return v
+
+    def predict_rest(self) -> None:
+        """The part of the step the bridge velocities do not depend on (the other bonds, the last
+        half-kick): the participant runs it while the interface solves."""
+        if self._split is not None and self._pending:
+            vv.predict_end(self.state, self.dyn, self.dt, self._split[1])
+            self._pending = False
 
     def correct(self, g: np.ndarray | None) -> None:
         """Coupled: g (nb, 3) m/s^2 on the bridge particles (zero elsewhere); uncoupled: (n, 3) or None."""
+        self.predict_rest()  # a no-op when the participant already ran it
         if g is not None and self.coupled:
-            full = np.zeros((self.state.n, 3))
-            full[self.bridge] = np.asarray(g, dtype=float).reshape(-1, 3)
-            full[self.clamped] = 0.0
-            g = full
+            # the bridge holds no clamped particle (build_beam refuses it), so g is zero elsewhere
+            vv.correct_rows(self.state, self.dyn, self.dt, self.bridge, g)
+            return
         vv.correct(self.state, self.dyn, self.dt, g)
 
     # ------------------------------------------------------------------ diagnostics

@@ -186,6 +186,42 @@ def bond_forces(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, f_o
         t_out[j, 2] += tjz
 
 
+@numba.njit(**_JIT)
+def bond_forces_subset(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, idx, f_out, t_out):
+    """Add the forces and torques of the bonds ``idx`` (int64, increasing) to f_out, t_out (n, 3).
+
+    The serial kernel over a subset, accumulating (no zeroing): two calls over a
+    partition of the bonds give :func:`bond_forces` up to the summation order,
+    and exactly for a particle whose bonds all lie in one part (the split step
+    of :func:`dem_solver.integrator.predict_begin`).
+    """
+    for k in range(idx.shape[0]):
+        b = idx[k]
+        i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz = _bond_resultants(
+            b, x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight)
+        f_out[j, 0] += fx
+        f_out[j, 1] += fy
+        f_out[j, 2] += fz
+        f_out[i, 0] -= fx
+        f_out[i, 1] -= fy
+        f_out[i, 2] -= fz
+        t_out[i, 0] += tix
+        t_out[i, 1] += tiy
+        t_out[i, 2] += tiz
+        t_out[j, 0] += tjx
+        t_out[j, 1] += tjy
+        t_out[j, 2] += tjz
+
+
+def bonds_touching(pairs: np.ndarray, particles: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Partition the bonds: (those with an end among ``particles``, the rest), int64 increasing each."""
+    mark = np.zeros(n, bool)
+    mark[np.asarray(particles, dtype=np.int64)] = True
+    pairs = np.asarray(pairs, dtype=np.int64)
+    touch = mark[pairs[:, 0]] | mark[pairs[:, 1]] if pairs.size else np.zeros(0, bool)
+    return np.flatnonzero(touch).astype(np.int64), np.flatnonzero(~touch).astype(np.int64)
+
+
 @numba.njit(parallel=True, **_JIT)
 def bond_resultants(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, fb_out, tb_out):
     """Per-bond resultants, parallel over bonds: fb_out (m, 3) = F_j (N), tb_out (m, 2, 3) = (T_i, T_j) (N m)."""
@@ -325,6 +361,11 @@ class BondForceField:
         else:
             bond_forces(x, q, *self._args, f_out, t_out)
         return f_out, t_out
+
+    def add_forces(self, x: np.ndarray, q: np.ndarray, idx: np.ndarray, f_out: np.ndarray,
+                   t_out: np.ndarray) -> None:
+        """Add the forces and torques of the bonds ``idx`` (int64 indices) to f_out, t_out (serial kernel)."""
+        bond_forces_subset(x, q, *self._args, idx, f_out, t_out)
 
     def resultants(self, x: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-bond F_j (m, 3) and (T_i, T_j) (m, 2, 3) (e.g. for the virial stress)."""

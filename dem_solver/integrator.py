@@ -113,6 +113,24 @@ def add_loads_kick(v, w, f, t, f_ext, t_ext, fixed, mass, inertia, dt, has_f, ha
             w[i, a] += ii * t[i, a]
 
 
+@numba.njit(**_JIT)
+def bridge_kick(v, f, f_ext, scale, mass, dt, rows, has_f, has_s, out):
+    """Step 3 for the particles ``rows`` only, into ``out`` (k, 3), state untouched:
+    ``out = v + dt/2 (s f + f_ext) / m`` - the same operations, in the same order, as
+    :meth:`Dynamics.scale_internal` followed by :func:`add_loads_kick` (rows not fixed)."""
+    h = 0.5 * dt
+    for k in range(rows.shape[0]):
+        i = rows[k]
+        im = h / mass[i]
+        for a in range(3):
+            fa = f[i, a]
+            if has_s:
+                fa = fa * scale[i]
+            if has_f:
+                fa = fa + f_ext[i, a]
+            out[k, a] = v[i, a] + im * fa
+
+
 def _as_loads(a: np.ndarray | None, n: int) -> tuple[np.ndarray, bool]:
     if a is None:
         return np.zeros((1, 3)), False
@@ -240,6 +258,47 @@ def predict(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
     return state.v
 
 
+def predict_begin(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarray, first: np.ndarray
+                  ) -> np.ndarray:
+    """The split step's first part: steps 1-3 for the particles ``rows`` only; returns their v* (k, 3).
+
+    Does the half-kick and drift of every particle, then adds the forces of the
+    bonds ``first`` only, which must hold every bond of the ``rows`` particles
+    (:func:`dem_solver.bonds.bonds_touching`): their forces are then complete
+    and their v* is exactly the one :func:`predict` would give.  The coupled
+    DEM publishes these (its bridge velocities) and computes the rest of the
+    step with :func:`predict_end` while the interface solves.  ``rows`` must
+    not be fixed.  Uses the serial bond kernel.
+    """
+    n = state.n
+    kick_drift(state.x, state.v, state.q, state.w, dyn.f, dyn.t, dyn.g, dyn.mass, dyn.inertia, float(dt))
+    dyn.f.fill(0.0)
+    dyn.t.fill(0.0)
+    dyn.field.add_forces(state.x, state.q, first, dyn.f, dyn.t)
+    f_ext, has_f = _as_loads(dyn.f_ext, n)
+    has_s = dyn.force_scale is not None
+    scale = dyn.force_scale if has_s else np.ones(1)
+    out = np.empty((rows.shape[0], 3))
+    bridge_kick(state.v, dyn.f, f_ext, scale, dyn.mass, float(dt), rows, has_f, has_s, out)
+    return out
+
+
+def predict_end(state: ParticleState, dyn: Dynamics, dt: float, rest: np.ndarray) -> np.ndarray:
+    """The split step's second part: the forces of the bonds ``rest``, loads and the final half-kick.
+
+    After it the state is that of :func:`predict` (the forces of particles with
+    bonds in both parts summed in another order: equal to round-off).
+    """
+    n = state.n
+    dyn.field.add_forces(state.x, state.q, rest, dyn.f, dyn.t)
+    dyn.scale_internal()
+    f_ext, has_f = _as_loads(dyn.f_ext, n)
+    t_ext, has_t = _as_loads(dyn.t_ext, n)
+    add_loads_kick(state.v, state.w, dyn.f, dyn.t, f_ext, t_ext, dyn.fixed_index(), dyn.mass, dyn.inertia,
+                   float(dt), has_f, has_t)
+    return state.v
+
+
 def predict_reference(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
     """Plain numpy reference of :func:`predict` (the same operations, array by array)."""
     h = 0.5 * dt
@@ -263,6 +322,16 @@ def correct(state: ParticleState, dyn: Dynamics, dt: float, g: np.ndarray | None
         return
     dyn.g[:] = g
     state.v += 0.5 * dt * dyn.g
+
+
+def correct_rows(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarray, g: np.ndarray) -> None:
+    """:func:`correct` for a g that is zero outside ``rows``: only those rows of v and dyn.g change.
+
+    Equal to ``correct`` with the full (n, 3) g provided ``dyn.g`` is zero outside
+    ``rows`` before the call (it is, if every correction goes through here)."""
+    g = np.asarray(g, dtype=float).reshape(-1, 3)
+    dyn.g[rows] = g
+    state.v[rows] += (0.5 * dt) * g
 
 
 def step(state: ParticleState, dyn: Dynamics, dt: float) -> None:

@@ -146,8 +146,9 @@ def main(args: ParticipantArgs) -> None:
                 else:
                     res = coupler.solve(v["cnem"], v["dem"], residual=recorded)
                 clock.lap("solve")
-                tr.publish(P.to_solver("cnem"), P.corr(n, res["g_cnem"].reshape(shapes["cnem"])))
+                # the DEM first: it is the slower solver, waiting on the critical path
                 tr.publish(P.to_solver("dem"), P.corr(n, res["g_dem"].reshape(shapes["dem"])))
+                tr.publish(P.to_solver("cnem"), P.corr(n, res["g_cnem"].reshape(shapes["cnem"])))
                 clock.lap("publish")
                 t = n * dt
                 if recorded:

@@ -262,3 +262,55 @@ def test_particle_force_weighting_scales_each_particles_total_force():
     assert np.abs(dyn.f.sum(axis=0)).max() > 1e-3 * np.abs(dyn.f).max()
     with pytest.raises(ValueError, match="force_scale"):
         dem.init(b, bonds, force_scale=w[:-1])
+
+
+@pytest.mark.parametrize("scaled", [False, True])
+def test_split_step_gives_the_bridge_velocities_first_and_the_same_step(scaled):
+    """predict_begin / predict_end (the coupled DEM's split step) against predict: the bridge rows' v*
+    returned early are exactly predict's (all their bonds are in the first part), and the state after
+    predict_end equals predict's to round-off; correct_rows equals correct with the full g."""
+    from dem_solver.bonds import bond_forces, bond_forces_subset, bonds_touching
+
+    rng = np.random.default_rng(11)
+    st_a, bonds = cluster(rng, (5, 3, 2))
+    kick(rng, st_a, strain=1e-3)
+    st_b = st_a.copy()
+    n = st_a.n
+    fixed = np.zeros(n, bool)
+    fixed[:3] = True  # clamped end, outside the bridge
+    st_a.v[fixed] = st_b.v[fixed] = 0.0
+    st_a.w[fixed] = st_b.w[fixed] = 0.0
+    rows = np.flatnonzero(st_a.x[:, 0] > 2.5 * 2 * R).astype(np.int64)  # the "bridge": the far half
+    assert 0 < rows.size < n and not fixed[rows].any()
+    kw = dict(f_ext=rng.normal(size=(n, 3)), fixed=fixed, bond_weight=rng.uniform(0.1, 1.0, bonds.m))
+    if scaled:
+        kw["force_scale"] = rng.uniform(0.2, 0.9, n)
+    dyn_a, dyn_b = dem.init(st_a, bonds, **kw), dem.init(st_b, bonds, **kw)
+    first, rest = bonds_touching(bonds.pairs, rows, n)
+    assert first.size + rest.size == bonds.m and 0 < first.size < bonds.m
+    # the subset kernel over all bonds is the full kernel, bit for bit
+    args = dyn_a.field._args
+    f1, t1, f2, t2 = (np.zeros((n, 3)) for _ in range(4))
+    bond_forces(st_a.x, st_a.q, *args, f1, t1)
+    bond_forces_subset(st_a.x, st_a.q, *args, np.arange(bonds.m, dtype=np.int64), f2, t2)
+    np.testing.assert_array_equal(f1, f2)
+    np.testing.assert_array_equal(t1, t2)
+    dt = 0.3 * dem.critical_time_step(st_a, bonds)
+    for k in range(6):
+        g = np.zeros((n, 3))
+        g[rows] = rng.normal(size=(rows.size, 3)) * 1e3
+        v_bridge = dem.predict_begin(st_a, dyn_a, dt, rows, first)
+        dem.predict_end(st_a, dyn_a, dt, rest)
+        dem.predict(st_b, dyn_b, dt)
+        # bit for bit: the rows' forces are summed over the same bonds in the same order
+        np.testing.assert_array_equal(v_bridge, st_a.v[rows])
+        if k == 0:  # same start, same bonds of the rows in the same order: predict's own v*
+            np.testing.assert_array_equal(v_bridge, st_b.v[rows])
+        dem.correct_rows(st_a, dyn_a, dt, rows, g[rows])
+        dem.correct(st_b, dyn_b, dt, g)
+    # round-off only: particles with bonds in both parts sum them in another order
+    for name in ("x", "v", "q", "w"):
+        a, b = getattr(st_a, name), getattr(st_b, name)
+        assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b)), name
+    np.testing.assert_array_equal(dyn_a.g, dyn_b.g)
+    assert np.all(st_a.v[fixed] == 0.0)

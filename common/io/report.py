@@ -821,10 +821,12 @@ def _time_split(run: dict) -> dict | None:
     """Where each process spent its step loop, per step (s), from the ``time_*_s`` attributes.
 
     Per role: ``step_s`` (loop wall time / steps) and each part's share of it
-    (solvers: compute, exchange, output; interface: wait, solve, publish,
-    output).  A solver's ``exchange`` is the time from publishing its
-    predicted velocities to holding the correction: messaging, the interface
-    solve, and waiting for the other solver.  The slower solver waits for no
+    (solvers: compute, overlap, exchange, output; interface: wait, solve,
+    publish, output).  A solver's ``overlap`` is the compute it does after
+    publishing its predicted velocities (the DEM's bonds away from the
+    bridge), its ``exchange`` the time it then still waits for the
+    correction: messaging, the interface solve and the other solver, less
+    what the overlap hid.  The slower solver waits for no
     one, so for a coupled run ``coupling_overhead_fraction`` = min over the
     solvers of exchange / loop is the share of the coupled step that the
     interface and the messaging take (the issue's 15 % budget), and

@@ -48,6 +48,9 @@ class Engine(Protocol):
 
     def predict(self) -> np.ndarray: ...
 
+    # optional: ``predict_rest()`` - work of the step the published velocities do not depend on,
+    # run between publishing them and receiving the correction (``correct`` must run it if not yet)
+
     def correct(self, g: np.ndarray | None) -> None: ...
 
     def sample(self) -> dict: ...
@@ -157,13 +160,18 @@ def run_solver(engine: Engine, scene: Scene, run_id: str, out_dir: Path, *, list
             recorder = Recorder(out_dir / f"{role}.h5", engine, scene, run_id, dt, n_steps, {}, energy_scale)
             nb = len(bridge_ids) if coupled else 0  # from the handshake: the description (dt_crit) is costly in 3D
             last_progress = 0.0
-            clock = StepClock(("compute", "exchange", "output"))
+            clock = StepClock(("compute", "overlap", "exchange", "output"))
+            # an engine may finish its step while the interface solves (the DEM's split step)
+            rest = getattr(engine, "predict_rest", None) if coupled else None
             for n in range(1, n_steps + 1):
                 clock.lap()
                 v = engine.predict()
                 if coupled:
                     clock.lap("compute")
                     tr.publish(P.to_interface(role), P.step(n, v))
+                    if rest is not None:
+                        rest()
+                        clock.lap("overlap")
                     msg = P.expect(tr.recv(P.to_solver(role)), ("corr",), "interface")
                     g = P.check_vector(msg, "g", n, (nb, v.shape[1]), "interface")
                     clock.lap("exchange")
