@@ -93,7 +93,9 @@ class Beam3D:
             self.bond_in_zone = np.zeros(m, bool)
         self._dt_crit = None
         self._split = None
-        self._pending = False
+        self._pending = False  # False, True or the energy buffer: predict_rest still to run
+        self._bond_energy = np.zeros(m)
+        self._energy_step = -1
 
     @property
     def coupled(self) -> bool:
@@ -176,11 +178,15 @@ class Beam3D:
         self.step += 1
         f_new = self._load_rows(self.t)
         self.dyn.f_ext[rows] = f_new
+        # a recorded step (every outputs.interval): the bond energies come out of the force pass
+        energy = None
+        if self.step % self.scene.outputs.interval == 0:
+            energy, self._energy_step = self._bond_energy, self.step
         if self._split is not None:
-            v = vv.predict_begin(self.state, self.dyn, self.dt, self.bridge, self._split[0])
-            self._pending = True
+            v = vv.predict_begin(self.state, self.dyn, self.dt, self.bridge, self._split[0], energy)
+            self._pending = energy if energy is not None else True
         else:
-            v = vv.predict(self.state, self.dyn, self.dt)
+            v = vv.predict(self.state, self.dyn, self.dt, energy)
             if self.coupled:
                 v = v[self.bridge].copy()
         self.external_work += float(0.5 * np.sum((f_old + f_new) * (self.state.x[rows] - x_old)))
@@ -189,8 +195,9 @@ class Beam3D:
     def predict_rest(self) -> None:
         """The part of the step the bridge velocities do not depend on (the other bonds, the last
         half-kick): the participant runs it while the interface solves."""
-        if self._split is not None and self._pending:
-            vv.predict_end(self.state, self.dyn, self.dt, self._split[1])
+        if self._split is not None and self._pending is not False:
+            energy = self._pending if isinstance(self._pending, np.ndarray) else None
+            vv.predict_end(self.state, self.dyn, self.dt, self._split[1], energy)
             self._pending = False
 
     def correct(self, g: np.ndarray | None) -> None:
@@ -216,7 +223,10 @@ class Beam3D:
         s = self.state
         ke_p = 0.5 * (self.wmass * np.sum(s.v**2, axis=1) + self.winertia * np.sum(s.w**2, axis=1))
         if self.dyn is not None:
-            ie_b = self.dyn.field.energy(s.x, s.q)
+            if self._energy_step == self.step and self._pending is False:
+                ie_b = self._bond_energy  # from this step's force pass (predict)
+            else:
+                ie_b = self.dyn.field.energy(s.x, s.q)
             if self.particle_form:  # no energy of its own: report the bond-weighted one (not conserved)
                 ie_b = ie_b * self.w_bond
         else:

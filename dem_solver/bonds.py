@@ -133,6 +133,23 @@ def _bond_resultants(b, x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, wei
     """(i, j, F_j, T_i, T_j) of bond b; F_i = -F_j."""
     i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi = _bond_kinematics(
         b, x, q, pairs, d0_i, d0_j, m0_i, m0_j)
+    return _resultants(b, i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
+
+
+@numba.njit(inline="always", **_JIT)
+def _energy(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight):
+    """Weighted elastic energy of bond b from its kinematics, J (the quadratic form of the module docstring)."""
+    dl = L - L0[b]
+    ub = 0.5 * EA[b] * dl * dl / L0[b]
+    ub += 2.0 * EI[b] / L * (t1x * t1x + t1y * t1y + t1z * t1z + t1x * t2x + t1y * t2y + t1z * t2z
+                             + t2x * t2x + t2y * t2y + t2z * t2z)
+    ub += 0.5 * GJ[b] * psi * psi / L
+    return weight[b] * ub
+
+
+@numba.njit(inline="always", **_JIT)
+def _resultants(b, i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight):
+    """(i, j, F_j, T_i, T_j) of bond b from its kinematics."""
     wb = weight[b]
     fa = EA[b] * (L - L0[b]) / L0[b]
     ks = 6.0 * EI[b] / (L * L)
@@ -213,6 +230,32 @@ def bond_forces_subset(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weig
         t_out[j, 2] += tjz
 
 
+@numba.njit(**_JIT)
+def bond_forces_energy_subset(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, idx, f_out, t_out,
+                              u_out):
+    """:func:`bond_forces_subset` that also writes each bond's energy to u_out[b] (b in idx): one
+    kinematics pass where forces then :func:`bond_energy` take two (a recorded step's energies)."""
+    for k in range(idx.shape[0]):
+        b = idx[k]
+        i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi = _bond_kinematics(
+            b, x, q, pairs, d0_i, d0_j, m0_i, m0_j)
+        u_out[b] = _energy(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
+        i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz = _resultants(
+            b, i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
+        f_out[j, 0] += fx
+        f_out[j, 1] += fy
+        f_out[j, 2] += fz
+        f_out[i, 0] -= fx
+        f_out[i, 1] -= fy
+        f_out[i, 2] -= fz
+        t_out[i, 0] += tix
+        t_out[i, 1] += tiy
+        t_out[i, 2] += tiz
+        t_out[j, 0] += tjx
+        t_out[j, 1] += tjy
+        t_out[j, 2] += tjz
+
+
 def bonds_touching(pairs: np.ndarray, particles: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Partition the bonds: (those with an end among ``particles``, the rest), int64 increasing each."""
     mark = np.zeros(n, bool)
@@ -278,12 +321,7 @@ def bond_energy(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, u_o
     for b in range(pairs.shape[0]):
         i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi = _bond_kinematics(
             b, x, q, pairs, d0_i, d0_j, m0_i, m0_j)
-        dl = L - L0[b]
-        ub = 0.5 * EA[b] * dl * dl / L0[b]
-        ub += 2.0 * EI[b] / L * (t1x * t1x + t1y * t1y + t1z * t1z + t1x * t2x + t1y * t2y + t1z * t2z
-                                 + t2x * t2x + t2y * t2y + t2z * t2z)
-        ub += 0.5 * GJ[b] * psi * psi / L
-        u_out[b] = weight[b] * ub
+        u_out[b] = _energy(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
 
 
 def incidence(pairs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -363,9 +401,21 @@ class BondForceField:
         return f_out, t_out
 
     def add_forces(self, x: np.ndarray, q: np.ndarray, idx: np.ndarray, f_out: np.ndarray,
-                   t_out: np.ndarray) -> None:
-        """Add the forces and torques of the bonds ``idx`` (int64 indices) to f_out, t_out (serial kernel)."""
-        bond_forces_subset(x, q, *self._args, idx, f_out, t_out)
+                   t_out: np.ndarray, energy: np.ndarray | None = None) -> None:
+        """Add the forces and torques of the bonds ``idx`` (int64 indices) to f_out, t_out (serial kernel);
+        with ``energy`` (m,), also write those bonds' energies (J) to it in the same pass."""
+        if energy is None:
+            bond_forces_subset(x, q, *self._args, idx, f_out, t_out)
+        else:
+            bond_forces_energy_subset(x, q, *self._args, idx, f_out, t_out, energy)
+
+    @property
+    def all_bonds(self) -> np.ndarray:
+        """0 .. m-1 as int64 (cached): the index set of :meth:`add_forces` over every bond."""
+        idx = getattr(self, "_all", None)
+        if idx is None or idx.size != self.bonds.m:
+            idx = self._all = np.arange(self.bonds.m, dtype=np.int64)
+        return idx
 
     def resultants(self, x: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-bond F_j (m, 3) and (T_i, T_j) (m, 2, 3) (e.g. for the virial stress)."""

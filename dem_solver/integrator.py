@@ -238,7 +238,19 @@ def init(state: ParticleState, bonds: BondSet, *, bond_weight: np.ndarray | floa
     return dyn
 
 
-def predict(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
+def _bond_pass(state: ParticleState, dyn: Dynamics, energy: np.ndarray | None) -> None:
+    """dyn.f, dyn.t = the bond forces at the state; with ``energy`` (m,) also the bond energies, one pass."""
+    if energy is None or dyn.field.parallel:
+        dyn.field.forces(state.x, state.q, dyn.f, dyn.t)
+        if energy is not None:
+            energy[:] = dyn.field.energy(state.x, state.q)
+        return
+    dyn.f.fill(0.0)
+    dyn.t.fill(0.0)
+    dyn.field.add_forces(state.x, state.q, dyn.field.all_bonds, dyn.f, dyn.t, energy)
+
+
+def predict(state: ParticleState, dyn: Dynamics, dt: float, energy: np.ndarray | None = None) -> np.ndarray:
     """Steps 1-3 in place: half-kick (with g_n), drift, new forces, half-kick without coupling.
 
     On return ``state.v`` holds the predicted velocity v* (returned, a view),
@@ -246,10 +258,12 @@ def predict(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
     constrained), ``dyn.f``, ``dyn.t`` the forces at x_{n+1}, q_{n+1}.
     Two fused numba passes around the bond kernel (:func:`kick_drift`,
     :func:`add_loads_kick`); :func:`predict_reference` is the same step in numpy.
+    ``energy`` (m,): also the (weighted) bond energies at x_{n+1}, J, from the
+    force pass itself (a recorded step).
     """
     n = state.n
     kick_drift(state.x, state.v, state.q, state.w, dyn.f, dyn.t, dyn.g, dyn.mass, dyn.inertia, float(dt))
-    dyn.field.forces(state.x, state.q, dyn.f, dyn.t)
+    _bond_pass(state, dyn, energy)
     dyn.scale_internal()
     f_ext, has_f = _as_loads(dyn.f_ext, n)
     t_ext, has_t = _as_loads(dyn.t_ext, n)
@@ -258,8 +272,8 @@ def predict(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
     return state.v
 
 
-def predict_begin(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarray, first: np.ndarray
-                  ) -> np.ndarray:
+def predict_begin(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarray, first: np.ndarray,
+                  energy: np.ndarray | None = None) -> np.ndarray:
     """The split step's first part: steps 1-3 for the particles ``rows`` only; returns their v* (k, 3).
 
     Does the half-kick and drift of every particle, then adds the forces of the
@@ -268,13 +282,14 @@ def predict_begin(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarr
     and their v* is exactly the one :func:`predict` would give.  The coupled
     DEM publishes these (its bridge velocities) and computes the rest of the
     step with :func:`predict_end` while the interface solves.  ``rows`` must
-    not be fixed.  Uses the serial bond kernel.
+    not be fixed.  Uses the serial bond kernel; ``energy`` (m,) as in
+    :func:`predict` (the ``first`` bonds here, the others in predict_end).
     """
     n = state.n
     kick_drift(state.x, state.v, state.q, state.w, dyn.f, dyn.t, dyn.g, dyn.mass, dyn.inertia, float(dt))
     dyn.f.fill(0.0)
     dyn.t.fill(0.0)
-    dyn.field.add_forces(state.x, state.q, first, dyn.f, dyn.t)
+    dyn.field.add_forces(state.x, state.q, first, dyn.f, dyn.t, energy)
     f_ext, has_f = _as_loads(dyn.f_ext, n)
     has_s = dyn.force_scale is not None
     scale = dyn.force_scale if has_s else np.ones(1)
@@ -283,14 +298,15 @@ def predict_begin(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarr
     return out
 
 
-def predict_end(state: ParticleState, dyn: Dynamics, dt: float, rest: np.ndarray) -> np.ndarray:
+def predict_end(state: ParticleState, dyn: Dynamics, dt: float, rest: np.ndarray,
+                energy: np.ndarray | None = None) -> np.ndarray:
     """The split step's second part: the forces of the bonds ``rest``, loads and the final half-kick.
 
     After it the state is that of :func:`predict` (the forces of particles with
     bonds in both parts summed in another order: equal to round-off).
     """
     n = state.n
-    dyn.field.add_forces(state.x, state.q, rest, dyn.f, dyn.t)
+    dyn.field.add_forces(state.x, state.q, rest, dyn.f, dyn.t, energy)
     dyn.scale_internal()
     f_ext, has_f = _as_loads(dyn.f_ext, n)
     t_ext, has_t = _as_loads(dyn.t_ext, n)
@@ -329,9 +345,21 @@ def correct_rows(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarra
 
     Equal to ``correct`` with the full (n, 3) g provided ``dyn.g`` is zero outside
     ``rows`` before the call (it is, if every correction goes through here)."""
-    g = np.asarray(g, dtype=float).reshape(-1, 3)
-    dyn.g[rows] = g
-    state.v[rows] += (0.5 * dt) * g
+    g = np.ascontiguousarray(g, dtype=float).reshape(-1, 3)
+    if g.shape[0] != rows.shape[0]:
+        raise ValueError(f"g has {g.shape[0]} rows for {rows.shape[0]} particles")
+    correct_rows_kernel(state.v, dyn.g, np.asarray(rows, dtype=np.int64), g, float(dt))
+
+
+@numba.njit(**_JIT)
+def correct_rows_kernel(v, g_keep, rows, g, dt):
+    """``g_keep[rows] = g``, ``v[rows] += dt/2 g`` (rows distinct; the numpy form is the reference)."""
+    h = 0.5 * dt
+    for k in range(rows.shape[0]):
+        i = rows[k]
+        for a in range(3):
+            g_keep[i, a] = g[k, a]
+            v[i, a] += h * g[k, a]
 
 
 def step(state: ParticleState, dyn: Dynamics, dt: float) -> None:

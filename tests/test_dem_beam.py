@@ -91,3 +91,20 @@ def test_only_the_largest_bonded_body_is_kept():
     # a 4-chain, a detached bonded pair and a rattler
     pairs = np.array([[0, 1], [1, 2], [2, 3], [4, 5]])
     assert largest_bonded_component(7, pairs).tolist() == [True] * 4 + [False] * 3
+
+
+@pytest.mark.parametrize("model", ["dem", "coupled"])
+def test_recorded_energy_from_the_force_pass(model):
+    """On a recorded step the bond energy comes out of the step's force pass (split or not): it equals
+    the separate energy kernel at the same state bit for bit, and off-record steps compute it afresh."""
+    scene = load_scene("validation-tension", SMALL + [f"model={model}", "outputs.interval=3"])
+    beam = build_beam(scene)
+    beam.start(0.5 * beam.critical_dt())
+    for _ in range(7):
+        beam.predict()
+        if hasattr(beam, "predict_rest"):
+            beam.predict_rest()
+        beam.correct(np.zeros((beam.bridge.size, 3)) if model == "coupled" else None)
+        direct = float(np.sum(beam.dyn.field.energy(beam.state.x, beam.state.q)))
+        assert beam.sample()["energy/internal"] == direct
+    assert beam._energy_step == 6 and beam.step == 7  # step 7 was not recorded: computed afresh above

@@ -314,3 +314,38 @@ def test_split_step_gives_the_bridge_velocities_first_and_the_same_step(scaled):
         assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b)), name
     np.testing.assert_array_equal(dyn_a.g, dyn_b.g)
     assert np.all(st_a.v[fixed] == 0.0)
+
+
+def test_energy_from_the_force_pass_and_the_row_correction_kernel():
+    """The fused force + energy pass gives bond_energy's values and bond_forces' forces bit for bit (the
+    same kinematics and formulas), in the plain and the split step; correct_rows_kernel is the numpy
+    v[rows] += dt/2 g, g_keep[rows] = g."""
+    from dem_solver.bonds import bonds_touching
+
+    rng = np.random.default_rng(5)
+    st, bonds = cluster(rng, (4, 3, 2))
+    kick(rng, st, strain=1e-3)
+    dyn = dem.init(st, bonds, bond_weight=rng.uniform(0.2, 1.0, bonds.m))
+    st_b, dyn_b = st.copy(), dem.init(st, bonds, bond_weight=dyn.field.weight)
+    dt = 0.3 * dem.critical_time_step(st, bonds)
+    u = np.full(bonds.m, np.nan)
+    dem.predict(st, dyn, dt, energy=u)
+    dem.predict(st_b, dyn_b, dt)
+    np.testing.assert_array_equal(u, dyn.field.energy(st.x, st.q))
+    np.testing.assert_array_equal(dyn.f, dyn_b.f)
+    np.testing.assert_array_equal(st.v, st_b.v)
+    rows = np.flatnonzero(st.x[:, 0] > 2 * R).astype(np.int64)
+    first, rest = bonds_touching(bonds.pairs, rows, st.n)
+    u[:] = np.nan
+    dem.predict_begin(st, dyn, dt, rows, first, energy=u)
+    dem.predict_end(st, dyn, dt, rest, energy=u)
+    np.testing.assert_array_equal(u, dyn.field.energy(st.x, st.q))  # every bond written once
+    g = rng.normal(size=(rows.size, 3))
+    v_ref, g_ref = st.v.copy(), dyn.g.copy()
+    v_ref[rows] += 0.5 * dt * g
+    g_ref[rows] = g
+    dem.correct_rows(st, dyn, dt, rows, g)
+    np.testing.assert_array_equal(st.v, v_ref)
+    np.testing.assert_array_equal(dyn.g, g_ref)
+    with pytest.raises(ValueError, match="rows"):
+        dem.correct_rows(st, dyn, dt, rows, g[:-1])
