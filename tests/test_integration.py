@@ -92,12 +92,16 @@ def test_packet_scene_end_to_end(tmp_path):
     # time split: every process accounts for its whole step loop (the uncharged remainder is the
     # progress message and loop bookkeeping, microseconds of a ~1 ms step: 5 % leaves room for a busy machine)
     ts = s["time_split"]
-    for role, parts in (("dem", ("compute", "exchange", "output")), ("cnem", ("compute", "exchange", "output")),
+    solver_parts = ("compute", "overlap", "exchange", "output")
+    for role, parts in (("dem", solver_parts), ("cnem", solver_parts),
                         ("interface", ("wait", "solve", "publish", "output"))):
         fractions = [ts[role][f"{p}_fraction"] for p in parts]
         assert all(f >= 0 for f in fractions) and 0.95 < sum(fractions) <= 1.0 + 1e-9, (role, ts[role])
         assert ts[role]["step_s"] * n == pytest.approx(ts[role]["loop_s"])
     assert ts["coupling_overhead_fraction"] == min(ts["dem"]["exchange_fraction"], ts["cnem"]["exchange_fraction"])
+    for role in ("dem", "cnem"):  # the round trip is the exchange plus what the overlap hid
+        frac = ts[role]["exchange_fraction"] + ts[role]["overlap_fraction"]
+        assert ts[role]["round_trip_s"] == pytest.approx(frac * ts[role]["step_s"])
     plots = bdcouple("report", str(run))
     assert plots.returncode == 0 and len(list((run).rglob("*.png"))) >= 4
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from common.cli.study_speed import (SpeedRow, format_speed_table, history_rel_l2, pareto_front,
-                                    run_speed_accuracy, run_stability)
+                                    run_speed_accuracy, run_stability, speed_accuracy_runs)
+from common.errors import BdcoupleError
 
 
 def test_rel_l2_against_analytic_values():
@@ -39,6 +40,23 @@ def test_speed_table_ratios():
     table = format_speed_table(rows, "beam")
     assert "| coupled | 10 | 100 | 10.0 | 4.00x | 1.50 % |" in table
     assert "| full DEM | 10 | 100 | 40.0 | 1.00x | 0.00 % |" in table
+
+
+@pytest.mark.parametrize("scene_name", ["validation-tension", "paper-beam"])
+def test_speed_settings_are_valid_scenes(scene_name):
+    """Every run of the study loads (the overrides fit the scene), the coupled DEM covers less than the
+    full beam, and a scene without settings is refused by name."""
+    from common.io.scene import load_scene
+
+    runs = speed_accuracy_runs("0.4mm" if scene_name == "validation-tension" else None, scene_name)
+    models = [load_scene(scene_name, ov).model for _, ov in runs]
+    assert models[:2] == ["dem", "cnem"] and set(models[2:]) == {"coupled"}
+    for _, ov in runs[2:]:
+        sc = load_scene(scene_name, ov)
+        lo, hi = sc.dem_extent
+        assert 0 < lo < hi == sc.geometry.length
+    with pytest.raises(BdcoupleError, match="not 'notched-beam'"):
+        speed_accuracy_runs(None, "notched-beam")
 
 
 @pytest.mark.integration

@@ -178,8 +178,10 @@ def _time_split_lines(ts: dict | None) -> list[str]:
                           if k.endswith("_fraction"))
         lines.append(f"  time per step {role:9s}      {1e3 * ts[role]['step_s']:.3f} ms ({parts})")
     if "coupling_overhead_fraction" in ts:
+        slow = ts["slowest_solver"]
         lines.append(f"  {'interface + messaging':30s} {100 * ts['coupling_overhead_fraction']:.1f} % of the step "
-                     f"(the {ts['slowest_solver']} process's wait)")
+                     f"(the {slow} process's wait; round trip {1e3 * ts[slow].get('round_trip_s', 0.0):.3f} ms, "
+                     f"{100 * ts[slow].get('overlap_fraction', 0.0):.0f} % of the step overlapped by its compute)")
     return lines
 
 

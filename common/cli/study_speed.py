@@ -48,6 +48,15 @@ COUPLED_SETTINGS = (
     ("coupled, DEM on 3/25, L_B 8 mm", ["regions.dem_start=88mm", "coupling.L_B=8mm", "coupling.h_B=4mm"]),
     ("coupled, DEM on 2/5, L_B 10 mm", ["regions.dem_start=60mm", "coupling.L_B=10mm", "coupling.h_B=5mm"]),
 )
+# The paper beam (L = 20 mm, D = 2 mm, R = 0.05 mm: ~75 000 particles in full): its coupled DEM holds 20 000
+# particles in the paper, ~26 000 of ours on [13, 20] mm (CNEM on [0, 15] mm, ~690 nodes against its 626)
+PAPER_BEAM_SETTINGS = (
+    ("coupled, DEM on [13, 20] mm (paper's ~20 000 particles), L_B 2 mm", ["regions.dem_start=13mm",
+                                                                        "coupling.L_B=2mm"]),
+    ("coupled, DEM on [13, 20] mm, lead 3 R", ["regions.dem_start=13mm", "coupling.L_B=2mm", LEAD_3R]),
+    ("coupled, DEM on [10, 20] mm, L_B 2 mm", ["regions.dem_start=10mm", "coupling.L_B=2mm"]),
+)
+SCENE_SETTINGS = {"validation-tension": COUPLED_SETTINGS, "paper-beam": PAPER_BEAM_SETTINGS}
 
 
 # ----------------------------------------------------------------------------- shared helpers
@@ -141,12 +150,15 @@ class SpeedRow:
     split: dict = field(default_factory=dict)
 
 
-def speed_accuracy_runs(radius: str | None) -> list[tuple[str, list[str]]]:
+def speed_accuracy_runs(radius: str | None, scene_name: str = SPEED_SCENE) -> list[tuple[str, list[str]]]:
+    """(label, overrides) of the study's runs on ``scene_name``: full DEM, full CNEM, its coupled settings."""
+    if scene_name not in SCENE_SETTINGS:
+        raise BdcoupleError(f"speed-accuracy has coupled settings for {sorted(SCENE_SETTINGS)}, not '{scene_name}'")
     base = [f"dem.mean_radius={radius}"] if radius else []
     runs = [("full DEM", base + ["model=dem"]), ("full CNEM", base + ["model=cnem"])]
-    lead = f"regions.dem_lead={3 * load_scene(SPEED_SCENE, base).dem.mean_radius!r}"
+    lead = f"regions.dem_lead={3 * load_scene(scene_name, base).dem.mean_radius!r}"
     runs += [(label, base + ["model=coupled"] + [lead if o == LEAD_3R else o for o in ov])
-             for label, ov in COUPLED_SETTINGS]
+             for label, ov in SCENE_SETTINGS[scene_name]]
     return runs
 
 
@@ -154,7 +166,7 @@ def run_speed_accuracy(out_dir: Path, scene_name: str = SPEED_SCENE, radius: str
                        duration: str | None = None, settings=None, progress: bool = False) -> list[SpeedRow]:
     """Run the study; write results.json, table.md and speed_accuracy.png into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    runs = settings if settings is not None else speed_accuracy_runs(radius)
+    runs = settings if settings is not None else speed_accuracy_runs(radius, scene_name)
     if duration:
         runs = [(label, ov + [f"time.duration={duration}"]) for label, ov in runs]
     scenes = [(label, load_scene(scene_name, ov), ov) for label, ov in runs]

@@ -826,7 +826,8 @@ def _time_split(run: dict) -> dict | None:
     publishing its predicted velocities (the DEM's bonds away from the
     bridge), its ``exchange`` the time it then still waits for the
     correction: messaging, the interface solve and the other solver, less
-    what the overlap hid.  The slower solver waits for no
+    what the overlap hid; ``round_trip_s`` is the two together per step (the
+    time from publishing to holding the correction).  The slower solver waits for no
     one, so for a coupled run ``coupling_overhead_fraction`` = min over the
     solvers of exchange / loop is the share of the coupled step that the
     interface and the messaging take (the issue's 15 % budget), and
@@ -843,6 +844,8 @@ def _time_split(run: dict) -> dict | None:
                  if k.startswith("time_") and k.endswith("_s") and k != "time_loop_s"}
         out[role] = {"step_s": loop / int(steps), "loop_s": loop,
                      **{f"{k}_fraction": v / loop for k, v in parts.items() if loop > 0}}
+        if "exchange" in parts:  # publish -> correction in hand, hidden (overlap) or not
+            out[role]["round_trip_s"] = (parts["exchange"] + parts.get("overlap", 0.0)) / int(steps)
     if not out:
         return None
     solvers = [r for r in SOLVER_ROLES if r in out and "exchange_fraction" in out[r]]
