@@ -172,6 +172,23 @@ def _resultants(b, i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, E
 
 
 # ---------------------------------------------------------------------- kernels
+@numba.njit(inline="always", **_JIT)
+def _add_bond(f_out, t_out, i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz):
+    """Accumulate one bond's resultants: F_j on j, -F_j on i, T_i on i, T_j on j."""
+    f_out[j, 0] += fx
+    f_out[j, 1] += fy
+    f_out[j, 2] += fz
+    f_out[i, 0] -= fx
+    f_out[i, 1] -= fy
+    f_out[i, 2] -= fz
+    t_out[i, 0] += tix
+    t_out[i, 1] += tiy
+    t_out[i, 2] += tiz
+    t_out[j, 0] += tjx
+    t_out[j, 1] += tjy
+    t_out[j, 2] += tjz
+
+
 @numba.njit(**_JIT)
 def bond_forces(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, f_out, t_out):
     """Bond forces and torques on the particles (serial kernel; overwrites f_out, t_out).
@@ -189,18 +206,7 @@ def bond_forces(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, f_o
     for b in range(pairs.shape[0]):
         i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz = _bond_resultants(
             b, x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight)
-        f_out[j, 0] += fx
-        f_out[j, 1] += fy
-        f_out[j, 2] += fz
-        f_out[i, 0] -= fx
-        f_out[i, 1] -= fy
-        f_out[i, 2] -= fz
-        t_out[i, 0] += tix
-        t_out[i, 1] += tiy
-        t_out[i, 2] += tiz
-        t_out[j, 0] += tjx
-        t_out[j, 1] += tjy
-        t_out[j, 2] += tjz
+        _add_bond(f_out, t_out, i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz)
 
 
 @numba.njit(**_JIT)
@@ -216,18 +222,7 @@ def bond_forces_subset(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weig
         b = idx[k]
         i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz = _bond_resultants(
             b, x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight)
-        f_out[j, 0] += fx
-        f_out[j, 1] += fy
-        f_out[j, 2] += fz
-        f_out[i, 0] -= fx
-        f_out[i, 1] -= fy
-        f_out[i, 2] -= fz
-        t_out[i, 0] += tix
-        t_out[i, 1] += tiy
-        t_out[i, 2] += tiz
-        t_out[j, 0] += tjx
-        t_out[j, 1] += tjy
-        t_out[j, 2] += tjz
+        _add_bond(f_out, t_out, i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz)
 
 
 @numba.njit(**_JIT)
@@ -242,18 +237,7 @@ def bond_forces_energy_subset(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, G
         u_out[b] = _energy(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
         i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz = _resultants(
             b, i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
-        f_out[j, 0] += fx
-        f_out[j, 1] += fy
-        f_out[j, 2] += fz
-        f_out[i, 0] -= fx
-        f_out[i, 1] -= fy
-        f_out[i, 2] -= fz
-        t_out[i, 0] += tix
-        t_out[i, 1] += tiy
-        t_out[i, 2] += tiz
-        t_out[j, 0] += tjx
-        t_out[j, 1] += tjy
-        t_out[j, 2] += tjz
+        _add_bond(f_out, t_out, i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz)
 
 
 def bonds_touching(pairs: np.ndarray, particles: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
