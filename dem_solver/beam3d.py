@@ -93,7 +93,8 @@ class Beam3D:
             self.bond_in_zone = np.zeros(m, bool)
         self._dt_crit = None
         self._split = None
-        self._pending = False  # False, True or the energy buffer: predict_rest still to run
+        self._rest_pending = False  # predict ran its first part; predict_rest still to run
+        self._rest_energy = None  # the energy buffer predict_rest fills too (a recorded step)
         self._bond_energy = np.zeros(m)
         self._energy_step = -1
 
@@ -184,7 +185,7 @@ class Beam3D:
             energy, self._energy_step = self._bond_energy, self.step
         if self._split is not None:
             v = vv.predict_begin(self.state, self.dyn, self.dt, self.bridge, self._split[0], energy)
-            self._pending = energy if energy is not None else True
+            self._rest_pending, self._rest_energy = True, energy
         else:
             v = vv.predict(self.state, self.dyn, self.dt, energy)
             if self.coupled:
@@ -195,10 +196,9 @@ class Beam3D:
     def predict_rest(self) -> None:
         """The part of the step the bridge velocities do not depend on (the other bonds, the last
         half-kick): the participant runs it while the interface solves."""
-        if self._split is not None and self._pending is not False:
-            energy = self._pending if isinstance(self._pending, np.ndarray) else None
-            vv.predict_end(self.state, self.dyn, self.dt, self._split[1], energy)
-            self._pending = False
+        if self._rest_pending:
+            vv.predict_end(self.state, self.dyn, self.dt, self._split[1], self._rest_energy)
+            self._rest_pending, self._rest_energy = False, None
 
     def correct(self, g: np.ndarray | None) -> None:
         """Coupled: g (nb, 3) m/s^2 on the bridge particles (zero elsewhere); uncoupled: (n, 3) or None."""
@@ -223,7 +223,7 @@ class Beam3D:
         s = self.state
         ke_p = 0.5 * (self.wmass * np.sum(s.v**2, axis=1) + self.winertia * np.sum(s.w**2, axis=1))
         if self.dyn is not None:
-            if self._energy_step == self.step and self._pending is False:
+            if self._energy_step == self.step and not self._rest_pending:
                 ie_b = self._bond_energy  # from this step's force pass (predict)
             else:
                 ie_b = self.dyn.field.energy(s.x, s.q)
