@@ -827,10 +827,11 @@ def _time_split(run: dict) -> dict | None:
     bridge), its ``exchange`` the time it then still waits for the
     correction: messaging, the interface solve and the other solver, less
     what the overlap hid; ``round_trip_s`` is the two together per step (the
-    time from publishing to holding the correction).  The slower solver waits for no
-    one, so for a coupled run ``coupling_overhead_fraction`` = min over the
-    solvers of exchange / loop is the share of the coupled step that the
-    interface and the messaging take (the issue's 15 % budget), and
+    time from publishing to holding the correction).  The slower solver
+    waits for no one, so for a coupled run ``coupling_overhead_fraction`` =
+    min over the solvers of exchange / loop is the share of the coupled step
+    still spent waiting for the interface and the messages (the issue's 15 %
+    budget; the round trip itself is longer where an overlap hides it), and
     ``interface_solve_fraction`` the interface's solve time over its loop.
     None when no process file carries the attributes (older runs).
     """
