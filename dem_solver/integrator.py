@@ -261,15 +261,9 @@ def predict(state: ParticleState, dyn: Dynamics, dt: float, energy: np.ndarray |
     ``energy`` (m,): also the (weighted) bond energies at x_{n+1}, J, from the
     force pass itself (a recorded step).
     """
-    n = state.n
     kick_drift(state.x, state.v, state.q, state.w, dyn.f, dyn.t, dyn.g, dyn.mass, dyn.inertia, float(dt))
     _bond_pass(state, dyn, energy)
-    dyn.scale_internal()
-    f_ext, has_f = _as_loads(dyn.f_ext, n)
-    t_ext, has_t = _as_loads(dyn.t_ext, n)
-    add_loads_kick(state.v, state.w, dyn.f, dyn.t, f_ext, t_ext, dyn.fixed_index(), dyn.mass, dyn.inertia,
-                   float(dt), has_f, has_t)
-    return state.v
+    return _finish_step(state, dyn, dt)
 
 
 def predict_begin(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarray, first: np.ndarray,
@@ -305,8 +299,14 @@ def predict_end(state: ParticleState, dyn: Dynamics, dt: float, rest: np.ndarray
     After it the state is that of :func:`predict` (the forces of particles with
     bonds in both parts summed in another order: equal to round-off).
     """
-    n = state.n
     dyn.field.add_forces(state.x, state.q, rest, dyn.f, dyn.t, energy)
+    return _finish_step(state, dyn, dt)
+
+
+def _finish_step(state: ParticleState, dyn: Dynamics, dt: float) -> np.ndarray:
+    """Step 3 once the bond forces are in dyn.f, dyn.t: the particle weighting, the loads, the fixed
+    particles and the final half-kicks (the last pass of :func:`predict` and :func:`predict_end`)."""
+    n = state.n
     dyn.scale_internal()
     f_ext, has_f = _as_loads(dyn.f_ext, n)
     t_ext, has_t = _as_loads(dyn.t_ext, n)
