@@ -32,7 +32,7 @@ from common.numerics.model1d import default_checkpoints
 from common.numerics.sampling import energy_sample
 from dem_solver import integrator as vv
 from dem_solver.bonds import bonds_touching
-from dem_solver.state import BondSet, ParticleState
+from dem_solver.state import BondSet, ParticleState, quat_rotate
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ class Beam3D:
     state: ParticleState
     bonds: BondSet
     clamped: np.ndarray  # bool (n,)
-    loaded: np.ndarray  # int indices of the free-end face
+    loaded: np.ndarray  # int indices of the free-end slab (centres within 2 R of x = L)
     load_dir: np.ndarray  # (k, 3) unit load share per loaded particle (force per unit magnitude)
     checkpoints: list  # (name, slab mask, x)
     x0: np.ndarray  # reference positions (n, 3)
@@ -97,6 +97,13 @@ class Beam3D:
         self._rest_energy = None  # the energy buffer predict_rest fills too (a recorded step)
         self._bond_energy = np.zeros(m)
         self._energy_step = -1
+        # The load acts on the end face x = L, not at the slab's centres ~R inside it: each loaded
+        # particle carries its share f_i at the face point x_i + (L - x_i) e_x, i.e. f_i plus the couple
+        # (L - x_i) e_x x f_i (a dead load: directions fixed). The free end is probed at the same points.
+        self._arm = np.zeros((self.loaded.size, 3))
+        self._arm[:, 0] = self.scene.geometry.length - self.x0[self.loaded, 0]
+        self.load_couple = np.cross(self._arm, self.load_dir)  # (k, 3) N m per unit magnitude
+        self._has_couple = bool(np.any(self.load_couple != 0.0))
 
     @property
     def coupled(self) -> bool:
@@ -116,6 +123,14 @@ class Beam3D:
         f = np.zeros((self.state.n, 3))
         f[self.loaded] = self._load_rows(t)
         return f
+
+    def _t_ext(self, t: float) -> np.ndarray | None:
+        """The load's couples (n, 3) N m (face-equivalent load), None when it has none (tension)."""
+        if not self._has_couple:
+            return None
+        c = np.zeros((self.state.n, 3))
+        c[self.loaded] = self._couple_rows(t)
+        return c
 
     @property
     def particle_form(self) -> bool:
@@ -154,12 +169,15 @@ class Beam3D:
         self.state.w[self.clamped] = 0.0
         if self.particle_form:
             self.dyn = vv.init(self.state, self.bonds, mass=self.wmass, inertia=self.winertia,
-                               f_ext=self._f_ext(0.0), fixed=self.clamped, force_scale=self.w_particle)
+                               f_ext=self._f_ext(0.0), t_ext=self._t_ext(0.0), fixed=self.clamped,
+                               force_scale=self.w_particle)
         elif self.coupled:
             self.dyn = vv.init(self.state, self.bonds, bond_weight=self.w_bond, mass=self.wmass,
-                               inertia=self.winertia, f_ext=self._f_ext(0.0), fixed=self.clamped)
+                               inertia=self.winertia, f_ext=self._f_ext(0.0), t_ext=self._t_ext(0.0),
+                               fixed=self.clamped)
         else:
-            self.dyn = vv.init(self.state, self.bonds, f_ext=self._f_ext(0.0), fixed=self.clamped)
+            self.dyn = vv.init(self.state, self.bonds, f_ext=self._f_ext(0.0), t_ext=self._t_ext(0.0),
+                               fixed=self.clamped)
         # Coupled: the step is split so that the bridge velocities leave before the rest of the bond
         # forces are computed (predict / predict_rest); the bonds of the bridge particles go first.
         self._split = None
@@ -170,15 +188,27 @@ class Beam3D:
         """The (weighted) load on the loaded particles at time t, (k, 3) N (zero elsewhere)."""
         return self._load_factor(t) * self.load_dir * self.w_particle[self.loaded, None]
 
+    def _couple_rows(self, t: float) -> np.ndarray:
+        """The (weighted) couples of the face-equivalent load on the loaded particles, (k, 3) N m."""
+        return self._load_factor(t) * self.load_couple * self.w_particle[self.loaded, None]
+
     def predict(self) -> np.ndarray:
         """Steps 1-3; coupled: only as far as the bridge velocities (returned), the rest in predict_rest."""
         rows = self.loaded
         x_old = self.state.x[rows]
         f_old = self.dyn.f_ext[rows]  # the load is zero outside the loaded rows
+        if self._has_couple:
+            # the couples' work over the step: the drift turns each particle by dt w_{n+1/2} exactly
+            c_old = self.dyn.t_ext[rows]
+            turn = self.dt * (self.state.w[rows] + 0.5 * self.dt * self.dyn.t[rows] / self.dyn.inertia[rows, None])
         self.t += self.dt
         self.step += 1
         f_new = self._load_rows(self.t)
         self.dyn.f_ext[rows] = f_new
+        if self._has_couple:
+            c_new = self._couple_rows(self.t)
+            self.dyn.t_ext[rows] = c_new
+            self.external_work += float(0.5 * np.sum((c_old + c_new) * turn))
         # a recorded step (every outputs.interval): the bond energies come out of the force pass
         energy = None
         if self.step % self.scene.outputs.interval == 0:
@@ -211,8 +241,11 @@ class Beam3D:
 
     # ------------------------------------------------------------------ diagnostics
     def free_end_response(self) -> dict:
-        u = self.state.x[self.loaded] - self.x0[self.loaded]
-        r = self.x0[self.loaded] - np.array([0.0, 0.0, 0.0])
+        """Mean displacement (3,) m and rotation about x (rad) of the end face x = L: each loaded
+        particle's face point x_i + (L - x_i) e_x carried by its translation and rotation."""
+        idx = self.loaded
+        u = self.state.x[idx] - self.x0[idx] + quat_rotate(self.state.q[idx], self._arm) - self._arm
+        r = self.x0[idx].copy()
         r[:, 0] = 0.0
         r2 = np.sum(r * r, axis=1)
         rot = np.cross(r, u)[:, 0] / np.where(r2 > 0, r2, np.inf)

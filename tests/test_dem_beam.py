@@ -44,6 +44,42 @@ def test_step_load_energy_balance(tension_run):
     assert np.max(np.abs(total)) < 5e-4 * np.max(np.abs(work))
 
 
+def test_bending_load_energy_balance():
+    """The transverse load acts on the end face: forces plus couples (L - x_i) e_x x f_i, whose work
+    over the particles' turns enters external_work: the balance closes as in tension."""
+    scene = load_scene("validation-bending", SMALL + ["time.duration=150us"])
+    beam = build_beam(scene)
+    assert beam._has_couple and np.abs(beam.load_couple[:, 2]).sum() > 0
+    run = run_local(scene, {"dem": beam})
+    total = run.total_energy()
+    work = run.series("dem", "energy/external_work")
+    # same O(dt^2) bound as in tension; without the couples' work it is off by 3.6 % of the work here
+    assert np.max(np.abs(total)) < 5e-4 * np.max(np.abs(work))
+
+
+def test_face_equivalent_load_and_probe():
+    """The loaded particles' forces and couples have the resultant and moment of the same forces put
+    at the face points (L, y_i, z_i); a rigid motion moves the probe as it moves those face points."""
+    from dem_solver.state import quat_from_rotvec, quat_rotate
+    scene = load_scene("validation-bending", SMALL + ["time.duration=10us"])
+    beam = build_beam(scene)
+    L = scene.geometry.length
+    x, f, c = beam.x0[beam.loaded], beam.load_dir, beam.load_couple
+    face = x.copy()
+    face[:, 0] = L
+    o = np.array([L, 0.0, 0.0])
+    assert np.allclose(np.sum(np.cross(x - o, f) + c, axis=0), np.sum(np.cross(face - o, f), axis=0),
+                       rtol=0, atol=1e-15)  # round-off of a unit-magnitude share
+    assert np.allclose(f.sum(axis=0), [0.0, 1.0, 0.0], atol=1e-12)
+    # rigid rotation phi about a point p plus a translation s, applied to every particle
+    phi, p, s = np.array([1e-3, -2e-3, 3e-3]), np.array([0.01, 0.002, -0.001]), np.array([1e-5, 2e-5, -3e-6])
+    q = quat_from_rotvec(np.broadcast_to(phi, (beam.state.n, 3)).copy())
+    beam.state.x[:] = p + quat_rotate(q, beam.x0 - p) + s
+    beam.state.q[:] = q
+    expected = (p + quat_rotate(q[:face.shape[0]], face - p) + s - face).mean(axis=0)
+    assert np.allclose(beam.free_end_response()["free_end/displacement"], expected, rtol=1e-12, atol=1e-18)
+
+
 def test_static_response_matches_vibration(tension_run):
     """u_mean = F L / (E_eff A) and f0 = sqrt(E_eff / rho) / (4 L) must give the same E_eff."""
     scene, _, run = tension_run
