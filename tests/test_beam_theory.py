@@ -1,10 +1,12 @@
 """Beam theory against the paper's 'Theory' rows (VALIDATION.md, Tables 4 and 7), and the frequency estimator."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
-from common.numerics.beam_theory import beam_theory, dominant_frequency
+from common.numerics.beam_theory import beam_theory, cowper_kappa, dominant_frequency, timoshenko_cantilever
 
 SILICA = dict(E=72.5e9, nu=0.17, rho=2200.0)
 
@@ -90,3 +92,67 @@ def test_mode_frequencies_beat_the_spectrum_peaks_on_a_short_record():
     peak = _spectrum_peak(t, y, 0.8 * 5000, 1.2 * 5000)
     fit = mode_frequencies(t, y, [1000.0, 3000.0, 5000.0])[2]
     assert abs(fit / f[2] - 1) < 1e-6 < abs(peak / f[2] - 1)  # exact sinusoids: the fit recovers them
+
+
+def _timoshenko_fe(L, D, E, nu, rho, n=800, rotary_inertia=True):
+    """Reference: clamped-free Timoshenko beam by n two-node elements (linear w and psi, one-point
+    shear integration against locking, consistent mass): first frequency (Hz) and tip deflection
+    per unit tip force. Converges as h^2, independently of the shooting in beam_theory."""
+    import scipy.linalg as sla
+
+    A, I = math.pi * D**2 / 4, math.pi * D**4 / 64
+    kGA = cowper_kappa(nu) * E / (2 * (1 + nu)) * A
+    h = L / n
+    K = np.zeros((2 * n + 2, 2 * n + 2))
+    M = np.zeros_like(K)
+    for e in range(n):
+        dofs = [2 * e, 2 * e + 1, 2 * e + 2, 2 * e + 3]            # (w, psi) at both nodes
+        b = np.array([-1 / h, -0.5, 1 / h, -0.5])                   # shear strain w' - psi at the midpoint
+        kb = np.zeros((4, 4))
+        kb[1, 1] = kb[3, 3] = E * I / h
+        kb[1, 3] = kb[3, 1] = -E * I / h
+        ke = kb + kGA * h * np.outer(b, b)
+        m1 = h / 6 * np.array([[2, 1], [1, 2]])
+        me = np.zeros((4, 4))
+        me[np.ix_([0, 2], [0, 2])] = rho * A * m1
+        if rotary_inertia:
+            me[np.ix_([1, 3], [1, 3])] = rho * I * m1
+        K[np.ix_(dofs, dofs)] += ke
+        M[np.ix_(dofs, dofs)] += me
+    free = slice(2, None)                                           # w = psi = 0 at the clamp
+    Kf, Mf = K[free, free], M[free, free]
+    if rotary_inertia:
+        lam = sla.eigh(Kf, Mf, eigvals_only=True, subset_by_index=[0, 0])[0]
+    else:                                                           # massless rotations: condense them out
+        w, p = slice(0, None, 2), slice(1, None, 2)
+        Kc = Kf[w, w] - Kf[w, p] @ np.linalg.solve(Kf[p, p], Kf[p, w])
+        lam = sla.eigh(Kc, Mf[w, w], eigvals_only=True, subset_by_index=[0, 0])[0]
+    rhs = np.zeros(len(Kf))
+    rhs[-2] = 1.0                                                   # unit force on the tip's w
+    tip = np.linalg.solve(Kf, rhs)[-2]
+    return math.sqrt(lam) / (2 * math.pi), tip
+
+
+@pytest.mark.parametrize("ld", [5.0, 10.0])
+def test_timoshenko_cantilever_against_finite_elements(ld):
+    """The validation beam (L/D = 5) and a longer one: shooting against 800 elements, whose
+    discretisation error (h^2, h = L/800) is ~1e-6 of f0; 1e-4 bounds both."""
+    D = 0.02
+    L = ld * D
+    tim = timoshenko_cantilever(1.0, L, D, **SILICA)
+    f_fe, tip_fe = _timoshenko_fe(L, D, **SILICA)
+    assert tim["f0"] == pytest.approx(f_fe, rel=1e-4)
+    assert tim["u_static"] == pytest.approx(tip_fe, rel=1e-4)
+    eb = beam_theory("transverse", 1.0, L, D, **SILICA)
+    # shear and rotary inertia lower f0 by ~ (D/L)^2 terms: 2.05 % at L/D = 5 (README), a quarter at 10
+    assert eb["f0_timoshenko"] == tim["f0"] and eb["u_mean_timoshenko"] == tim["u_static"]
+    assert 0.015 / (ld / 5) ** 2 < 1 - tim["f0"] / eb["f0"] < 0.025 / (ld / 5) ** 2
+
+
+def test_timoshenko_without_rotary_inertia_against_finite_elements():
+    """Shear alone (the rotary-inertia switch off): the same comparison, a different ODE term."""
+    L, D = 0.1, 0.02
+    tim = timoshenko_cantilever(1.0, L, D, **SILICA, rotary_inertia=False)
+    f_fe, _ = _timoshenko_fe(L, D, **SILICA, rotary_inertia=False)
+    assert tim["f0"] == pytest.approx(f_fe, rel=1e-4)
+    assert tim["f0"] > timoshenko_cantilever(1.0, L, D, **SILICA)["f0"]   # rotary inertia lowers it further

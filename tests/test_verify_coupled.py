@@ -90,7 +90,8 @@ def measure(name: str, model: str, radius: str, periods: float) -> dict:
     m = response_metrics(t, y)
     out = {"scene": name, "model": model, "radius": scene.dem.mean_radius, "t": t, "y": y, "u_mean": m["u_mean"],
            "f0": m["f0"], "theory_u": th["u_mean"], "theory_f0": th["f0"], "steps": run.n_steps, "dt": run.dt,
-           "build_s": build, "wall_s": wall, "dofs": {r: int(e.n_dofs) for r, e in engines.items()}}
+           "build_s": build, "wall_s": wall, "dofs": {r: int(e.n_dofs) for r, e in engines.items()},
+           "theory_u_timoshenko": th.get("u_mean_timoshenko"), "theory_f0_timoshenko": th.get("f0_timoshenko")}
     if run.coupler is not None:
         out.update(residual=float(np.max(run.residual)), n_mediator=int(run.coupler.n_mediator),
                    cond_A=float(run.coupler.cond_A), uncovered=float(run.coupler.volume_lost))
@@ -121,6 +122,13 @@ def table(rows: list[dict]) -> str:
                      f"{fmt(r['f0'], '.0f')} | {r['theory_f0']:.0f} | {fmt(_err(r['f0'], r['theory_f0']), '+.2%')} | "
                      f"{fmt(pf, 'g')} | {fmt(rl, '.2%')}{goal} | {fmt(r.get('rel_l2_dem_aligned'), '.2%')} | "
                      f"{fmt(r.get('rel_l2_cnem'), '.2%')} | {r['wall_s']:.1f} |")
+    timo = [r for r in rows if r.get("theory_f0_timoshenko")]
+    if timo:  # bending "theory" is Euler-Bernoulli; at L/D = 5 Timoshenko's beam is the closer reference
+        r0 = timo[0]
+        lines += ["", f"Bending against Timoshenko's beam (shear and rotary inertia: u = {r0['theory_u_timoshenko']:.4g}, "
+                      f"f0 = {r0['theory_f0_timoshenko']:.0f} Hz): " + ", ".join(
+                          f"{r['model']} {fmt(_err(r['u_mean'], r['theory_u_timoshenko']), '+.2%')} / "
+                          f"{fmt(_err(r['f0'], r['theory_f0_timoshenko']), '+.2%')}" for r in timo) + "."]
     return "\n".join(lines) + "\n"
 
 

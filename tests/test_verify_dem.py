@@ -40,6 +40,8 @@ def measure(name: str, radius: str, periods: float = 3.0, record_every: int = 5)
     out = {"scene": name, "radius": radius, "particles": beam.n_dofs, "u_mean": u, "theory_u": th["u_mean"],
            "f0": f0, "theory_f0": th["f0"], "u_err": u / th["u_mean"] - 1, "f0_err": f0 / th["f0"] - 1,
            "steps": run.n_steps}
+    if "f0_timoshenko" in th:
+        out["timo_u_err"], out["timo_f0_err"] = u / th["u_mean_timoshenko"] - 1, f0 / th["f0_timoshenko"] - 1
     if tension:
         for k in ("f1", "f2"):
             out[k], out[f"theory_{k}"] = res[k], th[k]
@@ -55,6 +57,9 @@ def table(rows) -> str:
         lines.append(f"| {r['scene']} | {r['radius']} | {r['particles']} | {r['u_mean']:.4g} | {r['theory_u']:.4g} | "
                      f"{pu:.3g} | {r['u_err']:+.2%} | {r['f0']:.0f} | {r['theory_f0']:.0f} | {pf} | "
                      f"{r['f0_err']:+.2%} |")
+    for r in rows:
+        if "timo_u_err" in r:  # Euler-Bernoulli above; Timoshenko's beam (shear, rotary inertia) is closer at L/D = 5
+            lines.append(f"\n{r['scene']} against Timoshenko's beam: u_mean {r['timo_u_err']:+.2%}, f0 {r['timo_f0_err']:+.2%}")
     modes = [r for r in rows if "f1" in r]
     if modes:
         lines += ["", "| scene | f1 (Hz) | theory | paper DEM | error | f2 (Hz) | theory | paper DEM | error |",

@@ -895,6 +895,8 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
         th = beam_theory(ld.kind, ld.magnitude, g.length, g.diameter, m.E, m.nu, m.rho)
         out = {"theory_u_mean": th["u_mean"], "theory_f0": th["f0"], "response": th["response"],
                "u_mean": None, "f0": None}
+        if "f0_timoshenko" in th:  # bending: Timoshenko's beam next to Euler-Bernoulli's
+            out.update({"theory_u_mean_timoshenko": th["u_mean_timoshenko"], "theory_f0_timoshenko": th["f0_timoshenko"]})
         tension = ld.kind == "step"  # a bar in tension: the next longitudinal modes f1 = 3 f0, f2 = 5 f0 too
     if tension:
         out.update({"theory_f1": th["f1"], "theory_f2": th["f2"], "f1": None, "f2": None})

@@ -4,11 +4,19 @@
 - bending: static U = F L^3 / (3 E I); f0 = (1.8751^2 / (2 pi)) sqrt(E I / (rho A L^4))
 - torsion: static theta = T L / (G J), G = E / (2 (1 + nu)); f0 = sqrt(G / rho) / (4 L)
 
+Bending of a short beam (L/D = 5 in the validation scenes) is closer to
+Timoshenko's beam, which the 3D models approach as they are refined:
+:func:`timoshenko_cantilever` gives its static tip deflection
+F L^3 / (3 E I) + F L / (kappa G A) (solid circle, Cowper's kappa =
+6 (1 + nu) / (7 + 6 nu)) and its first frequency (shear and rotary inertia),
+reported next to the Euler-Bernoulli values as ``*_timoshenko``.
+
 Under a step load the free end oscillates about the static value, so the
 time-mean of the response equals it.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -29,11 +37,68 @@ def beam_theory(kind: str, magnitude: float, length: float, diameter: float, E: 
     elif kind == "transverse":
         out = {"u_mean": magnitude * L**3 / (3 * E * I),
                "f0": 1.8751**2 / (2 * math.pi) * math.sqrt(E * I / (rho * A * L**4)), "response": "transverse displacement"}
+        tim = timoshenko_cantilever(magnitude, L, D, E, nu, rho)
+        out["u_mean_timoshenko"], out["f0_timoshenko"] = tim["u_static"], tim["f0"]
     elif kind == "torque":
         out = {"u_mean": magnitude * L / (G * J), "f0": math.sqrt(G / rho) / (4 * L), "response": "rotation"}
     else:
         out = {"u_mean": None, "f0": None, "response": None}
     return out
+
+
+def cowper_kappa(nu: float) -> float:
+    """Shear coefficient of a solid circular section (Cowper 1966)."""
+    return 6.0 * (1.0 + nu) / (7.0 + 6.0 * nu)
+
+
+def _timoshenko_ode(xi, y, lam, s2, r2):
+    """Timoshenko beam, free vibration, x = xi L, y = (w/L, dw/dxi / L, psi, dpsi/dxi); frequency
+    lam = rho A L^4 omega^2 / (E I); s2 = E I / (kappa G A L^2) (shear), r2 = I / (A L^2) (rotary inertia):
+    w'' = psi' - lam s2 w,  psi'' = -(w' - psi) / s2 - lam r2 psi (nondimensional)."""
+    w, dw, psi, dpsi = y
+    return [dw, dpsi - lam * s2 * w, dpsi, -(dw - psi) / s2 - lam * r2 * psi]
+
+
+def _clamped_free_determinant(lam: float, s2: float, r2: float) -> float:
+    """det of the free-end conditions (psi' = 0, w' - psi = 0) over the two solutions with w = psi = 0
+    at the clamp; zero at a natural frequency."""
+    from scipy.integrate import solve_ivp
+
+    cols = []
+    for y0 in ([0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]):
+        sol = solve_ivp(_timoshenko_ode, (0.0, 1.0), y0, args=(lam, s2, r2), method="DOP853", rtol=1e-11, atol=1e-13)
+        w, dw, psi, dpsi = sol.y[:, -1]
+        cols.append((dpsi, dw - psi))
+    return cols[0][0] * cols[1][1] - cols[0][1] * cols[1][0]
+
+
+@functools.lru_cache(maxsize=64)                        # ~1 s of shooting; reports ask again
+def timoshenko_cantilever(force: float, length: float, diameter: float, E: float, nu: float, rho: float,
+                          rotary_inertia: bool = True) -> dict:
+    """Clamped-free Timoshenko beam of solid circular section: ``u_static`` (tip deflection under the
+    tip force, m) and ``f0`` (first bending frequency, Hz, by shooting on the beam's ODEs; checked
+    against a finite-element Timoshenko beam in the tests). For slender beams (L/D > 50) the
+    shooting is ill-conditioned (solutions grow like exp(L / sqrt(E I / kappa G A))) and the
+    Euler-Bernoulli values are returned, which they then equal to < 1e-4."""
+    from scipy.optimize import brentq
+
+    L, D = length, diameter
+    A, I = math.pi * D**2 / 4, math.pi * D**4 / 64
+    G = E / (2 * (1 + nu))
+    kGA = cowper_kappa(nu) * G * A
+    s2 = E * I / (kGA * L**2)
+    r2 = I / (A * L**2) if rotary_inertia else 0.0
+    lam_eb = 1.8751040687**4
+    u = force * L**3 / (3 * E * I) + force * L / kGA
+    if L / D > 50:
+        lam = lam_eb
+    else:
+        grid = np.linspace(0.3, 1.05, 16) * lam_eb      # shear and rotary inertia only lower the frequency
+        dets = [_clamped_free_determinant(g, s2, r2) for g in grid]
+        k = next(i for i in range(len(grid) - 1) if dets[i] * dets[i + 1] <= 0)
+        lam = brentq(_clamped_free_determinant, grid[k], grid[k + 1], args=(s2, r2), xtol=1e-12 * lam_eb)
+    omega = math.sqrt(lam * E * I / (rho * A * L**4))
+    return {"u_static": u, "f0": omega / (2 * math.pi), "lambda": lam}
 
 
 def scene_theory(scene) -> dict:
