@@ -22,15 +22,20 @@ Algorithm (PHYSICS.md section 1, "Packing (cooker)")
    ``OVERLAP_TARGET``: a slow compression, and frictionless spheres
    compressed slowly jam isostatically (Z = 6) at random close packing.
 4. **Relaxation** at fixed radii with FIRE until max |f| < ``FORCE_TOL`` k Rm.
-5. **Decompression to jamming.** If the relaxed mean contact overlap is above
-   ``overlap_limit`` (the target compactness is beyond this sample's jamming
-   point), every radius is scaled down by one factor (secant steps on the
-   mean overlap, a relaxation after each) until it is below. This matters
-   for small samples: the layer of spheres along a wall is looser than the
-   bulk, so a few thousand spheres jam near 0.61-0.62 overall and holding
-   them at 0.63 over-compresses the interior (measured at 3000 spheres:
-   interior Z 7.1, overlaps up to 0.07 Rm). ``overlap_limit=None`` keeps
-   the exact target instead.
+5. **To the jamming state.** The relaxed packing's mean contact overlap is
+   brought into the band ``(0.7 +- 0.05) overlap_limit`` by scaling every
+   radius by one factor (secant steps on the mean overlap, a relaxation after
+   each), down or up. The packing's state is thus its overlap, not the
+   target compactness, which a sample's walls would otherwise decide: the
+   layer of spheres along a wall is looser than the bulk, so a few thousand
+   spheres jam near 0.61-0.62 overall and holding them at 0.63
+   over-compresses the interior (measured at 3000 spheres: interior Z 7.1,
+   overlaps up to 0.07 Rm), while 10^5 spheres held at 0.63 are looser
+   inside than 10^4 (mean overlap 0.4e-3 against 1.6e-3 Rm, interior Z 6.37
+   against 6.52 in the validation cylinders) and their bonded beams softer
+   (full-DEM tension u_mean -0.6 / +1.3 / +3.8 % at D/R = 33 / 50 / 67 when
+   only a decompression was done). ``overlap_limit=None`` keeps the exact
+   target instead.
 6. **Bonds.** Pairs whose gap ``|x_j - x_i| - R_i - R_j`` is below
    ``bond_gap * Rm`` (overlapping pairs included).
 
@@ -97,7 +102,7 @@ from dem_solver.geometry import Solid, scale_surface_rows, surface_distance
 log = logging.getLogger(__name__)
 
 #: bump when the algorithm or its constants change: it is part of the cache key
-CODE_VERSION = "packing-1"
+CODE_VERSION = "packing-2"
 
 _JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 
@@ -111,7 +116,9 @@ OVERLAP_TARGET = 5e-3     # mean overlap the growth rate is adapted to, Rm
 FORCE_TOL = 1e-4          # relaxation: max residual force, k Rm (5 % of a contact force at the overlap limit)
 FORCE_TOL_COARSE = 1e-3   # first relaxation, only to measure the overlaps before a decompression
 MAX_RELAX_STEPS = 200_000
-MAX_DECOMPRESS = 8        # secant rounds of the decompression
+MAX_DECOMPRESS = 12       # secant rounds of the final radius scaling
+GROW_STEP = 2e-3          # first radius-factor step up from an unjammed packing (doubled each round)
+OVERLAP_AIM, OVERLAP_BAND = 0.7, 0.05   # final mean overlap: (0.7 +- 0.05) overlap_limit
 CHUNK = 500               # kernel steps between progress updates
 
 # surface correction of the bonds (see :func:`surface_bond_factor`)
@@ -750,25 +757,44 @@ def _compact(x: np.ndarray, rf: np.ndarray, lists: _Lists, s0: float, target: fl
             rebuild()
     steps_grow = int(state[6])
     rebuild()
-    # a coarse relaxation tells whether the target compactness is beyond jamming (mean overlap above the limit)
+    # a coarse relaxation measures the mean overlap at the target compactness
     converged = relax(800, 850, FORCE_TOL_COARSE)
-    if overlap_limit is None or mean_overlap() <= overlap_limit:
+    if overlap_limit is None or abs(mean_overlap() - OVERLAP_AIM * overlap_limit) <= OVERLAP_BAND * overlap_limit:
         converged = relax(850, 1000, FORCE_TOL)
     steps_relax = int(state[6]) - steps_grow
-    # decompression: scale the radii down until the relaxed mean overlap is below the limit (jamming)
+    # to the jamming state: scale the radii (down or up) until the relaxed mean overlap is in the band
+    # OVERLAP_AIM +- OVERLAP_BAND of the limit, whatever the sample's size (its interior state: see above)
     history = [(float(state[0]), mean_overlap())]
     rounds = 0
-    while overlap_limit is not None and converged and history[-1][1] > overlap_limit and rounds < MAX_DECOMPRESS:
+    aim, band = (OVERLAP_AIM * overlap_limit, OVERLAP_BAND * overlap_limit) if overlap_limit is not None else (0, 0)
+    lo, hi = -math.inf, math.inf       # bracket of the radius factor: mean overlap below / above the aim
+    grow = GROW_STEP                   # step up while unjammed (few or no overlaps: the secant slope means nothing)
+    while overlap_limit is not None and converged and abs(history[-1][1] - aim) > band and rounds < MAX_DECOMPRESS:
         (s1, m1) = history[-1]
-        # a pair overlap drops by (R_i + R_j) ds ~ 2 ds at fixed centres; later rounds use the measured slope
-        slope = 2.0 if len(history) < 2 else max((history[-2][1] - m1) / (history[-2][0] - s1), 0.5)
-        state[0] = s1 - (m1 - 0.7 * overlap_limit) / slope
+        if m1 < aim:
+            lo = max(lo, s1)
+        else:
+            hi = min(hi, s1)
+        # a pair overlap changes by (R_i + R_j) ds ~ 2 ds at fixed centres; later rounds use the measured slope
+        slope = 2.0 if len(history) < 2 else (history[-2][1] - m1) / (history[-2][0] - s1)
+        s_new = s1 - (m1 - aim) / slope if slope > 0.5 else s1 - (m1 - aim) / 2.0
+        if m1 < 0.2 * aim and hi == math.inf and s_new < s1 + grow:
+            s_new, grow = s1 + grow, 2.0 * grow
+        if hi - lo < 1e-6:
+            # the structure rearranges under each scaling (more contacts after a compression), so an old
+            # bracket can go stale and collapse: drop it and go on with the secant
+            lo, hi = -math.inf, math.inf
+        if not lo < s_new < hi and math.isfinite(lo + hi):
+            s_new = 0.5 * (lo + hi)     # the secant left the bracket: bisect it
+        state[0] = s_new
         rounds += 1
-        converged = relax(850 + 30 * (rounds - 1), 850 + 30 * rounds, FORCE_TOL)
+        converged = relax(850 + 12 * (rounds - 1), 850 + 12 * rounds, FORCE_TOL)
         history.append((float(state[0]), mean_overlap()))
-    if overlap_limit is not None and history[-1][1] > overlap_limit:
-        log.warning("packing decompression left a mean overlap %.2e Rm above the limit %.1e after %d rounds",
-                    history[-1][1], overlap_limit, rounds)
+        log.debug("packing: radius scaling round %d: s = %.6f, mean overlap %.3e Rm, %d contacts", rounds,
+                  history[-1][0], history[-1][1], int(stats[0]))
+    if overlap_limit is not None and abs(history[-1][1] - aim) > band:
+        log.warning("packing left a mean overlap %.2e Rm outside the band %.2e +- %.1e after %d rounds",
+                    history[-1][1], aim, band, rounds)
     show(1000, "done")
     return {"steps_grow": steps_grow, "steps_relax": steps_relax,
             "steps_decompress": int(state[6]) - steps_grow - steps_relax, "decompress_rounds": rounds,
@@ -856,13 +882,15 @@ def pack(domain: Solid, *, n_particles: int | None = None, mean_radius: float | 
         mean radius (m; then n = round(phi V / (4/3 pi Rm^3 (1 + d^2))))
     dispersion : d, radii uniform in Rm (1 - d, 1 + d) before the common scaling
     seed : seed of the one random stream (insertion and radii)
-    target_compactness : phi = sum 4/3 pi R^3 / V grown to; the result is
-        below it when the sample jams first (see ``overlap_limit``)
+    target_compactness : phi = sum 4/3 pi R^3 / V grown to; the final
+        scaling to the overlap band (see ``overlap_limit``) then moves it to
+        the sample's jammed state, below it for small samples, slightly
+        above for large ones
     bond_gap : bond tolerance, fraction of the mean radius: pairs with gap
         |x_j - x_i| - R_i - R_j < bond_gap Rm are bonded (not in the cache key)
-    overlap_limit : largest mean contact overlap left after relaxation,
-        fraction of the mean radius; above it the radii are scaled down
-        (decompression to the jamming point). None: keep the target exactly
+    overlap_limit : scale of the mean contact overlap the relaxed packing is
+        brought to, (0.7 +- 0.05) overlap_limit, fraction of the mean radius,
+        by scaling the radii down or up. None: keep the target exactly
     cache_dir : cache folder (default :func:`default_cache_dir`); ``cache=False`` skips the cache
     progress : a tqdm bar on stderr
 

@@ -227,7 +227,7 @@ def test_compactness_coordination_isotropy_overlap(which, box_packing, cylinder_
     phi = np.sum(4.0 / 3.0 * math.pi * p.radii**3) / dom.volume
     assert phi == pytest.approx(p.compactness, rel=1e-12)
     # 0.60..0.66 is the physical window around PHYSICS.md's 0.63; a 3000-sphere sample jams below the 0.63 target (its wall
-    # layer is looser than the bulk), measured 0.612-0.614, and the decompression never exceeds the target
+    # layer is looser than the bulk): the final scaling to the overlap band brings it down (measured 0.612-0.614)
     assert 0.60 <= phi <= 0.63 * (1 + 1e-12)
     # interior: centres deeper than 3 R; the walls lower the coordination within ~1.5 diameters of them
     inner = p.interior(3.0 * p.mean_radius)
@@ -241,10 +241,11 @@ def test_compactness_coordination_isotropy_overlap(which, box_packing, cylinder_
     # sampling noise of a component ~ sqrt(4/45 / N_c) ~ 0.005 for ~4000 bonds; 0.05 flags a real anisotropy
     assert np.max(np.abs(fab - np.eye(3) / 3)) < 0.05
     assert np.trace(fab) == pytest.approx(1.0, rel=1e-12)
-    # overlaps left after relaxation: the decompression stops at a mean overlap below overlap_limit = 2e-3 R;
+    # overlaps left after relaxation: the final scaling stops in the band (0.7 +- 0.05) overlap_limit,
+    # overlap_limit = 2e-3 R (the independent recount sees the same contacts: same mean);
     # the largest of ~10^4 contacts is ~10x the mean (measured 0.011-0.019 R): 0.03 R bounds it
     ov_max, ov_mean = _independent_overlap(p, dom)
-    assert ov_mean <= 2e-3
+    assert 1.3e-3 * (1 - 1e-9) <= ov_mean <= 1.5e-3 * (1 + 1e-9)
     assert ov_max < 0.03
     assert p.max_overlap == pytest.approx(ov_max, rel=1e-9, abs=1e-12)
     # containment: every centre inside, every sphere inside up to the overlap bound
@@ -286,6 +287,19 @@ def test_mean_radius_mode_and_notch(notched_packing):
     assert np.count_nonzero(d < 0.01 * p.mean_radius) > 20
     inner = p.interior(3.0 * p.mean_radius)
     assert 5.0 <= p.coordination(inner) <= 7.5             # same reasons as for the box and the cylinder
+
+
+def test_a_loose_target_is_compressed_to_the_overlap_band():
+    """Below its jamming point (phi = 0.55 for 1000 spheres) a sample has almost no overlap: the final
+    scaling grows the radii until the mean overlap is in the band, as it shrinks them above jamming."""
+    dom = _box(1000)
+    p = pack(dom, n_particles=1000, seed=4, target_compactness=0.55, cache=False, progress=False)
+    ov_max, ov_mean = _independent_overlap(p, dom)
+    assert 1.3e-3 * (1 - 1e-9) <= ov_mean <= 1.5e-3 * (1 + 1e-9)       # (0.7 +- 0.05) x 2e-3
+    assert p.compactness > 0.58                                          # well above the target: jammed
+    q = pack(dom, n_particles=1000, seed=4, cache=False, progress=False)  # from above (0.63)
+    # the same jammed state from both sides, up to the sample's own randomness (measured 0.595 and 0.596)
+    assert p.compactness == pytest.approx(q.compactness, abs=0.01)
 
 
 def test_without_decompression_the_target_is_exact_and_overcompressed():
