@@ -84,6 +84,8 @@ targets E = 72.5 GPa, nu = 0.17; times with the packings cached - packing
 With the surface correction (calibration-2, the lines above are without it):
 10^4 particles, 3 samples: E_mu = 232.5 GPa, r_mu = 0.6994; fresh sample (seed 3):
 E -0.46 %, nu +0.001 (the box's stiffened wall layer carries 6 % of E_mu).
+With the packings brought to the overlap band (packing-2): E_mu = 233.3 GPa,
+r_mu = 0.6999; fresh sample (seed 3): E -0.52 %, nu +0.0011 (273 s in all).
 
 nu(r_mu) at 10^4: 0.356 (r_mu 0.2), 0.170 (0.70), 0.147 (0.77), -0.065 (1.5).
 The gauge virial and F/A agree within 0.3 %; a fresh-sample test at 10^4
