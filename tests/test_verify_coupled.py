@@ -70,12 +70,12 @@ def rel_l2_aligned(t, y, f0, t_ref, y_ref, f0_ref) -> float:
     return rel_l2(t, y, t_ref / s, y_ref)
 
 
-def measure(name: str, model: str, radius: str, periods: float) -> dict:
+def measure(name: str, model: str, radius: str, periods: float, extra: tuple = ()) -> dict:
     base = load_scene(name, [f"dem.mean_radius={radius}"])
     th = scene_theory(base)
     lead = [f"regions.dem_lead={LEAD_RADII * base.dem.mean_radius}"] if model == "coupled" else []
     scene = load_scene(name, [f"model={model}", f"dem.mean_radius={radius}", f"time.duration={periods / th['f0']}"]
-                       + lead)
+                       + lead + list(extra))
     tic = time.perf_counter()
     engines = build_engines(scene)
     build = time.perf_counter() - tic
@@ -180,12 +180,51 @@ def test_validation_beam_coupled(name):
         assert abs(c[key] / th - 1) <= worst + extra, (name, key, c[key], d[key], n[key], th)
 
 
+SEEDS = [int(v) for v in os.environ.get("BDCOUPLE_VERIFY_SEEDS", "1,2,3").split(",") if v.strip()]
+SCATTER: dict[str, dict] = {}
+
+
+def scatter_table(scatter: dict) -> str:
+    lines = [f"Full-DEM packing seeds ({', '.join(map(str, [0] + SEEDS))}; seed 0 is the table's full DEM): "
+             "the same beam, another random packing.", "",
+             "| beam | seed | mean error | f0 error | rel L2 vs seed 0 | coupled vs seed 0 | coupled vs the seed |",
+             "|---|---|---|---|---|---|---|"]
+    for name, sc in scatter.items():
+        for r in sc["rows"]:
+            lines.append(f"| {name.replace('validation-', '')} | {r['seed']} | "
+                         + ("–" if r["u_err"] is None else f"{r['u_err']:+.2%}") + f" | {r['f0_err']:+.2%} | "
+                         f"{r['rel_l2_seed0']:.2%} | {sc['coupled_vs_seed0']:.2%} | {r['coupled_vs']:.2%} |")
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.timeout(3600)
+@pytest.mark.parametrize("name", ["validation-tension", "validation-bending"])
+def test_coupled_within_the_full_dem_seed_scatter(name):
+    """How far is another full DEM? The same beam packed from other seeds: its free-end history lies
+    as far from the seed-0 full DEM as the scatter of a random packing's stiffness (~0.6 % in E, 1 sd,
+    measured on the calibration boxes) puts it after three periods. The coupled beam must be no
+    farther from the seed-0 full DEM than the farthest of these other full DEMs (the 2 % goal is
+    the xfail test below)."""
+    if name not in ROWS or not SEEDS:
+        pytest.skip("needs the beam's coupled and full-DEM runs of this session")
+    c, d = ROWS[name][0], ROWS[name][1]
+    rows = []
+    for seed in SEEDS:
+        o = measure(name, "dem", RADIUS, BEAMS[name], extra=(f"dem.seed={seed}",))
+        rows.append({"seed": seed, "u_err": _err(o["u_mean"], o["theory_u"]), "f0_err": o["f0"] / o["theory_f0"] - 1,
+                     "rel_l2_seed0": rel_l2(o["t"], o["y"], d["t"], d["y"]),
+                     "coupled_vs": rel_l2(c["t"], c["y"], o["t"], o["y"])})
+    SCATTER[name] = {"rows": rows, "coupled_vs_seed0": c["rel_l2_dem"]}
+    print("\n" + scatter_table({name: SCATTER[name]}), flush=True)
+    assert c["rel_l2_dem"] <= max(r["rel_l2_seed0"] for r in rows), SCATTER[name]
+
+
 def test_validation_table_written():
     """The whole table (after the four beams; skipped when run alone)."""
     if not ROWS:
         pytest.skip("no beam ran in this session")
     rows = [r for name in BEAMS for r in ROWS.get(name, [])]
-    text = table(rows)
+    text = table(rows) + ("\n" + scatter_table(SCATTER) if SCATTER else "")
     print("\n" + text)
     out = os.environ.get("BDCOUPLE_VERIFY_OUT")
     if out:
