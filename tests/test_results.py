@@ -373,3 +373,24 @@ def test_read_while_writer_alive(tmp_path):
             _check_prefix(data, name, exp, reported)
     finally:
         _sigkill(proc)
+
+
+def test_rows_past_the_committed_count_are_dropped(tmp_path):
+    """A writer killed between a series' resize and its data leaves trailing fill rows (0 for an int step
+    series, indistinguishable from data); the committed-row count written after each flush's data lets
+    the reader drop them. Simulated: the step series grown by 5 rows behind the writer's back."""
+    path = tmp_path / "cnem.h5"
+    rf = ResultFile(path, "cnem")
+    rf.series("step", dtype="i8")
+    rf.series("time")
+    rf.start()
+    for i in range(7):
+        rf.append("step", i + 1)
+        rf.append("time", 1e-6 * (i + 1))
+    rf.flush()
+    rf._series["step"].resize(12, axis=0)        # the extent reached the disk, the data did not
+    rf.close()
+    data = read_results(path)
+    np.testing.assert_array_equal(data["step"], np.arange(1, 8))
+    assert data["time"].shape == (7,)
+    assert results.COMMITTED not in data and results.COMMITTED not in data["dataset_attrs"]

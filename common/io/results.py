@@ -73,6 +73,9 @@ RUN_INDEX_NAME = "run.h5"
 SCENE_FILE_NAME = "scene.toml"
 FORMAT_VERSION = 1
 
+#: dataset of the rows per series complete on disk (hidden from :func:`read_results`)
+COMMITTED = "_committed_rows"
+
 #: Flush automatically when one series holds this many buffered rows ...
 FLUSH_ROWS = 256
 #: ... or when this many seconds have passed since the last flush (checked on append) ...
@@ -297,6 +300,11 @@ class ResultFile:
         if self._started:
             return
         f = self._require_declaring("start")
+        # rows per series known to be complete on disk, written after their data in every flush: a kill
+        # between a series' resize and its data leaves trailing fill rows, which the reader drops
+        self._names = list(self._series)
+        self._committed = f.create_dataset(COMMITTED, data=np.zeros(len(self._names), np.int64))
+        self._committed.attrs["series"] = json.dumps(self._names)
         f.flush()
         f.swmr_mode = True
         self._started = True
@@ -360,6 +368,10 @@ class ResultFile:
             self._written[key] = n0 + block.shape[0]
             buf.clear()
         self._f.flush()
+        if self._started:
+            self._committed[:] = np.array([self._written[k] for k in self._names], np.int64)
+            self._committed.flush()
+            self._f.flush()
         self._buffered_bytes = 0
         self._max_buffered_rows = 0
         self._last_flush = time.monotonic()
@@ -545,6 +557,13 @@ def _read_open_file(f: h5py.File) -> dict[str, Any]:
                 out["dataset_attrs"][name] = _read_attrs(obj.attrs)
 
     f.visititems(visit)
+    committed = out.pop(COMMITTED, None)
+    if committed is not None:  # drop rows whose extent reached the disk before their data (writer killed)
+        names = out["dataset_attrs"].pop(COMMITTED, {}).get("series", "[]")
+        names = json.loads(names) if isinstance(names, str) else list(names)
+        for name, n in zip(names, np.asarray(committed).tolist()):
+            if name in out and out[name].shape[0] > n:
+                out[name] = out[name][:n]
     return out
 
 
