@@ -23,7 +23,11 @@ on SWMR (single-writer / multiple-reader) mode.  From then on HDF5 orders its
 metadata writes so that the file on disk is consistent after every
 :meth:`ResultFile.flush`, whatever happens to the writer afterwards.  A
 process killed by SIGKILL therefore leaves a file that holds every row
-flushed before the kill.
+flushed before the kill. A kill in the middle of a flush can leave a
+series' new extent on disk without its data (fill rows: NaN, or 0 for
+integers); each flush therefore ends by writing the rows per series
+(dataset ``_committed_rows``, series names in its ``series`` attribute),
+and :func:`read_results` drops what lies beyond.
 
 What a reader needs for such a file (established by
 ``tests/test_results.py::test_sigkill_*``): the superblock of a file whose
