@@ -759,14 +759,14 @@ def _compact(x: np.ndarray, rf: np.ndarray, lists: _Lists, s0: float, target: fl
     rebuild()
     # a coarse relaxation measures the mean overlap at the target compactness
     converged = relax(800, 850, FORCE_TOL_COARSE)
-    if overlap_limit is None or abs(mean_overlap() - OVERLAP_AIM * overlap_limit) <= OVERLAP_BAND * overlap_limit:
+    aim, band = (OVERLAP_AIM * overlap_limit, OVERLAP_BAND * overlap_limit) if overlap_limit is not None else (0, 0)
+    if overlap_limit is None or abs(mean_overlap() - aim) <= band:
         converged = relax(850, 1000, FORCE_TOL)
     steps_relax = int(state[6]) - steps_grow
     # to the jamming state: scale the radii (down or up) until the relaxed mean overlap is in the band
     # OVERLAP_AIM +- OVERLAP_BAND of the limit, whatever the sample's size (its interior state: see above)
     history = [(float(state[0]), mean_overlap())]
     rounds = 0
-    aim, band = (OVERLAP_AIM * overlap_limit, OVERLAP_BAND * overlap_limit) if overlap_limit is not None else (0, 0)
     lo, hi = -math.inf, math.inf       # bracket of the radius factor: mean overlap below / above the aim
     grow = GROW_STEP                   # step up while unjammed (few or no overlaps: the secant slope means nothing)
     while overlap_limit is not None and converged and abs(history[-1][1] - aim) > band and rounds < MAX_DECOMPRESS:

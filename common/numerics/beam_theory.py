@@ -72,7 +72,6 @@ def _clamped_free_determinant(lam: float, s2: float, r2: float) -> float:
     return cols[0][0] * cols[1][1] - cols[0][1] * cols[1][0]
 
 
-@functools.lru_cache(maxsize=64)                        # ~1 s of shooting; reports ask again
 def timoshenko_cantilever(force: float, length: float, diameter: float, E: float, nu: float, rho: float,
                           rotary_inertia: bool = True) -> dict:
     """Clamped-free Timoshenko beam of solid circular section: ``u_static`` (tip deflection under the
@@ -80,6 +79,14 @@ def timoshenko_cantilever(force: float, length: float, diameter: float, E: float
     against a finite-element Timoshenko beam in the tests). For slender beams (L/D > 50) the
     shooting is ill-conditioned (solutions grow like exp(L / sqrt(E I / kappa G A))) and the
     Euler-Bernoulli values are returned, which they then equal to < 1e-4."""
+    u, f0, lam = _timoshenko_cached(float(force), float(length), float(diameter), float(E), float(nu), float(rho),
+                                    bool(rotary_inertia))
+    return {"u_static": u, "f0": f0, "lambda": lam}   # a fresh dict: the cache holds tuples
+
+
+@functools.lru_cache(maxsize=64)                        # ~1 s of shooting; reports ask again
+def _timoshenko_cached(force: float, length: float, diameter: float, E: float, nu: float, rho: float,
+                       rotary_inertia: bool) -> tuple[float, float, float]:
     from scipy.optimize import brentq
 
     L, D = length, diameter
@@ -98,7 +105,7 @@ def timoshenko_cantilever(force: float, length: float, diameter: float, E: float
         k = next(i for i in range(len(grid) - 1) if dets[i] * dets[i + 1] <= 0)
         lam = brentq(_clamped_free_determinant, grid[k], grid[k + 1], args=(s2, r2), xtol=1e-12 * lam_eb)
     omega = math.sqrt(lam * E * I / (rho * A * L**4))
-    return {"u_static": u, "f0": omega / (2 * math.pi), "lambda": lam}
+    return u, omega / (2 * math.pi), lam
 
 
 def scene_theory(scene) -> dict:
