@@ -3,8 +3,9 @@
 A cylinder along x in [0, L] is packed by the cooker, near-touching pairs are
 bonded (the bonds of the lateral wall layer stiffened by
 :func:`dem_solver.packing.surface_bond_factor`, as in the calibration), the particle density is chosen so that the total mass is
-rho_macro * V (paper: the packing is ~63 % compact). The ``left`` end clamps
-the particles within one mean diameter of x = 0; loads are spread over the
+rho_macro * V (paper: the packing is ~63 % compact). A clamped end is a cut
+through a support: the packing runs ``CLAMP_DEPTH`` mean radii past the face
+(V includes it) and the particles centred behind the face are fixed; loads are spread over the
 particles within one mean diameter of x = L, ramped over ``load.rise_time``:
 
 - ``step``: axial force F (x), equal shares;
@@ -293,6 +294,15 @@ def largest_bonded_component(n: int, pairs: np.ndarray) -> np.ndarray:
     return label == np.argmax(np.bincount(label))
 
 
+# A clamped end face is a cut through a support of the same material: the packing continues
+# CLAMP_DEPTH mean radii beyond the face and every particle whose centre lies behind the face is
+# fixed. The displacement field then extrapolates to zero at the face (a static solve of the
+# R = 1 mm tension beam, 5 seeds: -0.15 R, scatter 0.5 R); clamping the particles within 2 R of
+# a packing wall at the face, as before, put that zero +0.67 R inside the beam (2 seeds), which
+# shortens it: full-DEM f0 +0.4..+1.0 % at R = 0.6 mm. 3 R holds two layers of support.
+CLAMP_DEPTH = 3.0
+
+
 def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     """Pack, bond and load the scene's cylinder."""
     from dem_solver.geometry import Cylinder
@@ -301,7 +311,11 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     g, mat, dem = scene.geometry, scene.material, scene.dem
     L, D = g.length, g.diameter
     x_lo, x_hi = scene.dem_extent
-    domain = Cylinder(length=x_hi - x_lo, diameter=D, origin=(x_lo, 0.0, 0.0))
+    tol = 1e-9 * L
+    clamp_left = "left" in scene.bc.clamped and abs(x_lo) < tol
+    clamp_right = "right" in scene.bc.clamped and abs(x_hi - L) < tol
+    ext_lo, ext_hi = (CLAMP_DEPTH * dem.mean_radius * c for c in (clamp_left, clamp_right))
+    domain = Cylinder(length=x_hi - x_lo + ext_lo + ext_hi, diameter=D, origin=(x_lo - ext_lo, 0.0, 0.0))
     pk = pack(domain, mean_radius=dem.mean_radius, dispersion=dem.dispersion, seed=dem.seed,
               bond_gap=dem.bond_gap, progress=progress)
     x, radius, pairs = np.asarray(pk.positions, float), np.asarray(pk.radii, float), np.asarray(pk.bond_pairs, np.int64)
@@ -314,7 +328,7 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
         pairs = pairs[keep[pairs[:, 0]] & keep[pairs[:, 1]]]
         x, radius, pairs = x[keep], radius[keep], new_index[pairs]
         log.info("dropped %d particles outside the bonded body (%d of them unbonded)", int((~keep).sum()), n_free)
-    volume = math.pi * D**2 / 4 * (x_hi - x_lo)
+    volume = domain.volume
     density = mat.rho * volume / float(np.sum(4.0 / 3.0 * math.pi * radius**3))
     state = ParticleState.from_spheres(x, radius, density)
     # the wall layer's bonds (lateral surface) stiffened as in the calibration boxes (packing.surface_bond_factor)
@@ -322,12 +336,11 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     e_mu = dem.E_mu * surface_bond_factor(lateral, pairs, float(np.mean(radius)))
     bonds = BondSet.from_positions(x, radius, pairs, e_mu, dem.r_mu, dem.nu_mu)
     layer = 2.0 * dem.mean_radius
-    tol = 1e-9 * L
     clamped = np.zeros(state.n, bool)
-    if "left" in scene.bc.clamped and abs(x_lo) < tol:
-        clamped |= x[:, 0] < x_lo + layer
-    if "right" in scene.bc.clamped and abs(x_hi - L) < tol:
-        clamped |= x[:, 0] > x_hi - layer
+    if clamp_left:
+        clamped |= x[:, 0] < x_lo
+    if clamp_right:
+        clamped |= x[:, 0] > x_hi
     loaded = np.flatnonzero(x[:, 0] > L - layer)
     if loaded.size == 0:
         raise SceneError("dem.mean_radius", dem.mean_radius, "small enough that particles lie at the free end")

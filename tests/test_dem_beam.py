@@ -14,7 +14,7 @@ import pytest
 
 from common.io.scene import load_scene
 from common.numerics.beam_theory import dominant_frequency
-from dem_solver.beam3d import build_beam
+from dem_solver.beam3d import CLAMP_DEPTH, build_beam
 from interface_server.local import run_local
 
 SMALL = ["dem.mean_radius=2mm", "outputs.interval=1"]  # ~700 particles across D = 20 mm
@@ -30,10 +30,31 @@ def tension_run(tmp_path_factory):
 def test_mass_and_clamp(tension_run):
     scene, beam, run = tension_run
     g, m = scene.geometry, scene.material
-    assert beam.state.mass.sum() == pytest.approx(m.rho * math.pi * g.diameter**2 / 4 * g.length, rel=1e-12)
+    # the packing runs CLAMP_DEPTH mean radii into the support behind the clamped face x = 0
+    depth = CLAMP_DEPTH * scene.dem.mean_radius
+    assert beam.state.mass.sum() == pytest.approx(m.rho * math.pi * g.diameter**2 / 4 * (g.length + depth), rel=1e-12)
+    assert np.array_equal(beam.clamped, beam.x0[:, 0] < 0.0)  # fixed: the particles centred behind the face
+    assert beam.x0[:, 0].min() < -0.5 * depth  # the support holds more than one layer
     x = beam.state.x
     assert np.allclose(x[beam.clamped], beam.x0[beam.clamped], atol=0)  # clamped particles never move
     assert beam.clamped.sum() > 10 and beam.loaded.size > 10
+
+
+def test_linear_analysis_matches_the_run(tension_run):
+    """dem_solver.linear's static solve and axial mode are what the time-domain run measures."""
+    from common.numerics.beam_theory import beam_theory, response_metrics
+    from dem_solver import linear
+    scene, beam, run = tension_run
+    g, m, F = scene.geometry, scene.material, scene.load.magnitude
+    res = response_metrics(run.series("dem", "time"), run.series("dem", "free_end/displacement")[:, 0])
+    lin = linear.linearise(beam)
+    u_static = F * linear.axial_profile(beam, lin)["u_end"]
+    f0 = linear.fundamental(beam, "step", beam_theory("step", F, g.length, g.diameter, m.E, m.nu, m.rho)["f0"], lin)
+    print(f"u_mean {res['u_mean']:.5g} static {u_static:.5g}; f0 {res['f0']:.5g} linear {f0:.5g}")
+    # ~4 periods of an undamped step response: its time mean over whole periods is the static value
+    # up to the higher modes' share (measured 0.06 %), the estimated f0 the mode's (measured 0.03 %)
+    assert res["u_mean"] == pytest.approx(u_static, rel=5e-3)
+    assert res["f0"] == pytest.approx(f0, rel=3e-3)
 
 
 def test_step_load_energy_balance(tension_run):
@@ -90,8 +111,8 @@ def test_static_response_matches_vibration(tension_run):
     E_static = F * g.length / (A * u.mean())
     f0 = dominant_frequency(t, u)
     E_dynamic = m.rho * (4 * g.length * f0) ** 2
-    # measured 0.5 % (553 particles) and 1.8 % (4421): the clamped layer and the loaded face
-    # weigh differently in the two estimates; 5 % leaves room for packing-to-packing scatter
+    # measured 2.5 % (585 particles) and 0.25 % (R = 1 mm, 4547): the loaded end's extra compliance
+    # enters the static estimate only; 5 % leaves room for packing-to-packing scatter
     assert E_dynamic == pytest.approx(E_static, rel=0.05)
     assert 0.5 * m.E < E_static < 2.0 * m.E  # uncalibrated micro parameters: the right order
 
