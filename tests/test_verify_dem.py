@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 
 from common.io.scene import load_scene
@@ -76,7 +77,15 @@ def table(rows) -> str:
 def test_validation_beam_dem(name):
     r = measure(name, RADIUS, periods=2.0 if name == "validation-bending" else 3.0)
     print("\n" + table([r]))
-    assert abs(r["u_err"]) < 0.03 and abs(r["f0_err"]) < 0.02, r  # the DEM issue's goals
+    assert_dem_goals(r)
+
+
+def assert_dem_goals(r: dict) -> None:
+    """The DEM issue's goals, means within 3 % and f0 within 2 % of theory. For bending at L/D = 5
+    the theory is Timoshenko's beam (Euler-Bernoulli's, in the table's error column, is 2.0 % too
+    stiff and 2.05 % too high for a 3D cylinder this stubby)."""
+    u_err, f0_err = (r["timo_u_err"], r["timo_f0_err"]) if "timo_u_err" in r else (r["u_err"], r["f0_err"])
+    assert abs(u_err) < 0.03 and abs(f0_err) < 0.02, r
 
 
 def test_paper_beam_dem():
@@ -85,3 +94,47 @@ def test_paper_beam_dem():
     # the DEM issue's goals (VALIDATION.md Table 4): U_mean 2 %, f0 1 %, f1 1.5 %, f2 2 %
     assert abs(r["u_err"]) < 0.02 and abs(r["f0_err"]) < 0.01, r
     assert abs(r["f1_err"]) < 0.015 and abs(r["f2_err"]) < 0.02, r
+
+
+def measure_linear(name: str, radius: str, seed: int | None = None) -> dict:
+    """The beam's static response and fundamental by direct solves (dem_solver.linear), no time stepping."""
+    from dem_solver import linear
+    scene = load_scene(name, [f"dem.mean_radius={radius}"] + ([f"dem.seed={seed}"] if seed is not None else []))
+    g, m, ld = scene.geometry, scene.material, scene.load
+    th = beam_theory(ld.kind, ld.magnitude, g.length, g.diameter, m.E, m.nu, m.rho)
+    beam = build_beam(scene, progress=True)
+    lin = linear.linearise(beam)
+    u = ld.magnitude * linear.static_response(beam, lin)
+    f0 = linear.fundamental(beam, ld.kind, th["f0"], lin)
+    out = {"scene": name, "radius": radius, "particles": beam.n_dofs, "u_mean": u, "theory_u": th["u_mean"],
+           "f0": f0, "theory_f0": th["f0"], "u_err": u / th["u_mean"] - 1, "f0_err": f0 / th["f0"] - 1}
+    if "f0_timoshenko" in th:
+        out["timo_u_err"], out["timo_f0_err"] = u / th["u_mean_timoshenko"] - 1, f0 / th["f0_timoshenko"] - 1
+    if ld.kind == "step":
+        out.update({f"axial_{k}": v for k, v in linear.axial_profile(beam, lin).items()})
+    return out
+
+
+@pytest.mark.parametrize("name", ["validation-tension", "validation-bending", "validation-torsion"])
+def test_validation_beam_dem_linear(name):
+    """The time-domain goals checked on the static solve and the mode: minutes instead of an hour.
+    The run's u_mean and f0 are these up to the estimator (tests/test_dem_beam.py: 0.06 %, 0.03 %)."""
+    r = measure_linear(name, RADIUS)
+    print("\n" + table([r]))
+    assert_dem_goals(r)
+
+
+def test_clamp_plane_at_the_face():
+    """The clamped face is where the beam's static axial displacement extrapolates to zero.
+
+    R = 1 mm, five packings (the plane of one packing scatters by ~0.5 R): measured mean -0.15 R
+    with the support of dem_solver.beam3d; the earlier clamp (particles within 2 R of a packing
+    wall at the face) put it +0.67 R inside the beam, which this bound rejects."""
+    from dem_solver import linear
+    planes = []
+    for seed in range(5):
+        scene = load_scene("validation-tension", ["dem.mean_radius=1mm", f"dem.seed={seed}"])
+        p = linear.axial_profile(build_beam(scene))
+        planes.append(p["x_clamp"] / scene.dem.mean_radius)
+    print(f"\neffective clamp plane / R, seeds 0-4: {np.round(planes, 2)}, mean {np.mean(planes):+.2f}")
+    assert abs(np.mean(planes)) < 0.4

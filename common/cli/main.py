@@ -123,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     cb.add_argument("--no-check", action="store_true", help="skip the check on a fresh packing")
 
     vf = sub.add_parser("verify", help="the long verification runs (pytest -m slow), kept out of the default tests")
-    vf.add_argument("what", nargs="?", default="all", help="all, or a keyword selecting tests (e.g. dem, cnem)")
+    vf.add_argument("what", nargs="?", default="all", help="all; dem, cnem or coupled (that model's verification file); or a pytest keyword")
     vf.add_argument("--tests", type=Path, default=None, help="the tests folder (default: ./tests)")
 
     b = sub.add_parser("bench", help="benchmarks (ratios measured in one run)")
@@ -298,8 +298,12 @@ def _cmd_verify(a) -> int:
     tests = a.tests if a.tests is not None else Path("tests")
     if not tests.is_dir():
         raise BdcoupleError(f"no tests folder at {tests}: run from a source checkout or pass --tests")
-    cmd = [sys.executable, "-m", "pytest", str(tests), "-m", "slow", "-o", "addopts=", "-s", "-v"]
-    if a.what != "all":
+    # a model's name selects its verification file (`dem`: tests/test_verify_dem.py), anything else
+    # is a pytest keyword (`validation_beam_dem_linear`)
+    target = tests / f"test_verify_{a.what}.py"
+    cmd = [sys.executable, "-m", "pytest", str(target if target.is_file() else tests), "-m", "slow", "-o",
+           "addopts=", "-s", "-v"]
+    if a.what != "all" and not target.is_file():
         cmd += ["-k", a.what]
     return subprocess.call(cmd)
 
