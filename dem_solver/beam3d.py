@@ -11,12 +11,13 @@ particles within one mean diameter of x = L, ramped over ``load.rise_time``:
 - ``step``: axial force F (x), equal shares;
 - ``transverse``: force F along y, equal shares;
 - ``torque``: torque T about x as tangential forces f_i = T (e_x x r_i) / sum |r_i|^2
-  (r_i the particle's offset from the axis), so that sum r_i x f_i = T e_x;
+  (r_i the particle's offset in the section from the loaded particles' centroid), so that
+  sum f_i = 0 and sum r_i x f_i = T e_x;
 - ``velocity``: a uniform initial axial velocity, no load.
 
 Probes: the paper's check points as the mean axial velocity/displacement of the
 particles in a slab one mean diameter thick at x; the free end's mean
-displacement along the load and its mean rotation about x.
+displacement along the load and its least-squares rotation about x (:func:`section_rotation`).
 """
 from __future__ import annotations
 
@@ -246,11 +247,7 @@ class Beam3D:
         particle's face point x_i + (L - x_i) e_x carried by its translation and rotation."""
         idx = self.loaded
         u = self.state.x[idx] - self.x0[idx] + quat_rotate(self.state.q[idx], self._arm) - self._arm
-        r = self.x0[idx].copy()
-        r[:, 0] = 0.0
-        r2 = np.sum(r * r, axis=1)
-        rot = np.cross(r, u)[:, 0] / np.where(r2 > 0, r2, np.inf)
-        return {"free_end/displacement": u.mean(axis=0), "free_end/rotation": float(rot.mean())}
+        return {"free_end/displacement": u.mean(axis=0), "free_end/rotation": section_rotation(self.x0[idx], u)}
 
     def sample(self) -> dict:
         """Weighted energies (J; pure/overlap split by centre / bond midpoint in the zone), probes."""
@@ -280,6 +277,20 @@ class Beam3D:
 
     def fields(self) -> dict:
         return {"fields/time": self.t, "fields/u": (self.state.x - self.x0).copy(), "fields/v": self.state.v.copy()}
+
+
+def _section_offsets(x: np.ndarray) -> np.ndarray:
+    """(k, 3) offsets (0, y, z) of points from their centroid in the cross-section."""
+    r = x - x.mean(axis=0)
+    r[:, 0] = 0.0
+    return r
+
+
+def section_rotation(x: np.ndarray, u: np.ndarray) -> float:
+    """Least-squares rotation about x (rad) of points x (k, 3) displaced by u (k, 3): sum (r x u)_x / sum |r|^2,
+    r the offsets from the points' centroid in the section, so that a translation reads 0."""
+    r = _section_offsets(x)
+    return float(np.cross(r, u)[:, 0].sum() / np.sum(r * r))
 
 
 def largest_bonded_component(n: int, pairs: np.ndarray) -> np.ndarray:
@@ -351,8 +362,10 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     elif ld.kind == "transverse":
         share[:, 1] = 1.0 / loaded.size
     elif ld.kind == "torque":
-        r = x[loaded].copy()
-        r[:, 0] = 0.0
+        # about the loaded particles' centroid c in (y, z): sum f_i = 0, sum (x_i - c) x f_i = T e_x and
+        # so sum x_i x f_i = T e_x too; about the axis instead, a random end slab's offset centroid
+        # makes the shares a net transverse force (tens of N per 10 N m at R = 1 mm) that bends the beam
+        r = _section_offsets(x[loaded])
         share = np.cross(np.array([1.0, 0.0, 0.0]), r) / np.sum(r * r)
     if ld.kind == "velocity":
         state.v[:, 0] = ld.magnitude

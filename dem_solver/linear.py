@@ -93,13 +93,10 @@ def end_load(beam, direction: int) -> np.ndarray:
 def face_response(beam, u: np.ndarray) -> dict:
     """The beam's free-end probe for a small static displacement u (6 n,): the face points' mean
     ``displacement`` (3,) m and mean ``rotation`` about x (rad), as Beam3D.free_end_response."""
+    from dem_solver.beam3d import section_rotation
     idx = beam.loaded
     d = u.reshape(-1, 6)[idx, :3] + np.cross(u.reshape(-1, 6)[idx, 3:], _arm(beam))
-    r = beam.x0[idx].copy()
-    r[:, 0] = 0.0
-    r2 = np.sum(r * r, axis=1)
-    rot = np.cross(r, d)[:, 0] / np.where(r2 > 0, r2, np.inf)
-    return {"displacement": d.mean(axis=0), "rotation": float(rot.mean())}
+    return {"displacement": d.mean(axis=0), "rotation": section_rotation(beam.x0[idx], d)}
 
 
 def static_response(beam, lin: LinearBeam | None = None) -> float:

@@ -165,3 +165,20 @@ def test_recorded_energy_from_the_force_pass(model):
         direct = float(np.sum(beam.dyn.field.energy(beam.state.x, beam.state.q)))
         assert beam.sample()["energy/internal"] == direct
     assert beam._energy_step == 6 and beam.step == 7  # step 7 was not recorded: computed afresh above
+
+
+def test_torque_load_has_no_net_force_and_the_probe_ignores_translation():
+    """The torque shares sum to zero force and to a unit moment about x (the end slab's centroid is
+    off the axis in a random packing: shares taken about the axis were a net transverse force, which
+    excited the first bending mode and read as rotation); the probe's least-squares rotation reads a
+    small rigid rotation about x exactly and a translation as 0."""
+    from dem_solver.beam3d import section_rotation
+    scene = load_scene("validation-torsion", SMALL + ["time.duration=10us"])
+    beam = build_beam(scene)
+    x, f = beam.x0[beam.loaded], beam.load_dir
+    assert np.allclose(f.sum(axis=0), 0.0, atol=1e-12)  # round-off of unit-torque shares ~1e2 /m
+    assert np.allclose(np.cross(x, f).sum(axis=0) + beam.load_couple.sum(axis=0), [1.0, 0.0, 0.0], atol=1e-12)
+    theta, s = 1e-6, np.array([3e-7, -2e-6, 5e-7])
+    d = theta * np.cross(np.array([1.0, 0.0, 0.0]), x - x.mean(axis=0)) + s
+    assert section_rotation(x, d) == pytest.approx(theta, rel=1e-12)
+    assert abs(section_rotation(x, np.broadcast_to(s, x.shape))) < 1e-18
