@@ -11,20 +11,23 @@ against beam theory, the relative L2 distance of each free-end history from the 
 CNEM, wall time per run; paper Table 7 alongside. With BDCOUPLE_VERIFY_OUT=DIR the table
 (table.md), results.json and histories.png are written there.
 
+The CNEM of the coupled and full-CNEM runs has h_C = BDCOUPLE_VERIFY_HC (default 3 mm, where the
+full CNEM is within 0.2 % of Timoshenko's beam in bending; the scenes' 4 mm is 3.4 % stiff).
+
 Why the issue's goal (coupled history within 2 % of the own full DEM) is not asserted: the coupled
-beam is 80 % continuum, and the full DEM's own f0 differs from the continuum's by 1-3 % at R = 1 mm
-(tension +1.2 %, torsion +3.1 %), which accumulates phase over the three periods compared: the
-full CNEM itself lies 7.9 % (tension) to 27 % (torsion) from the full DEM. h_B (2.5-5 mm) and l
+beam is 80 % continuum, and one full DEM's f0 differs from the continuum's by ~1 % at R = 1 mm
+(packing to packing: tension f0 -0.8 to -2.3 % over seeds 0-3), which accumulates phase over the
+three periods compared; test_coupled_within_the_full_dem_seed_scatter compares the coupled
+distance with that of other packings' full DEMs instead. h_B (2.5-5 mm) and l
 (0.5-2 h_B) change the coupled tension rel L2 by <= 0.02 %; the DEM lead is the one setting that
 moved it (tension, 1 mm: mean error +2.1 % -> +0.7 %, rel L2 to the full CNEM 2.6 % -> 2.1 %).
 Asserted: constraint residual < 1e-8 m/s, and the coupling adds at most 1 % (means) and 0.5 %
 (f0) to the larger error of its two models against theory. The 2 % rel-L2 goal and the theory
 goals (means 2 %, f0 1 %) are xfail tests, reported in the table.
 
-Known failure at BDCOUPLE_VERIFY_RADIUS=0.7mm: the coupled DEM packing (with the lead) holds a
-bonded pair of loaded particles detached from the body at x = 98.8-99.4 mm (the DEM keeps every
-bonded particle, not only the body's connected component); it flies off under the load and the
-coupled tension mean comes out 43x theory.
+At BDCOUPLE_VERIFY_RADIUS=0.7mm the coupled DEM packing (with the lead) once held a bonded pair of
+loaded particles detached from the body, which flew off under the load (tension mean 43x theory);
+build_beam now keeps only the largest bonded component.
 """
 from __future__ import annotations
 
@@ -46,6 +49,9 @@ pytestmark = pytest.mark.slow
 
 RADIUS = os.environ.get("BDCOUPLE_VERIFY_RADIUS", "1mm")
 LEAD_RADII = float(os.environ.get("BDCOUPLE_VERIFY_LEAD", "3"))   # regions.dem_lead of the coupled runs, mean radii
+# the coupled and full-CNEM runs' node spacing: the scenes' 4 mm CNEM is 3.4 % too stiff in bending
+# against Timoshenko's beam, 3 mm is 0.2 % (bdcouple verify cnem), so that the table shows the coupling
+HC = os.environ.get("BDCOUPLE_VERIFY_HC", "3mm")
 BEAMS = {"validation-tension": 3.0, "validation-bending": 2.0, "validation-torsion": 3.0,
          "validation-initial-velocity": 3.0}                     # periods of f0 simulated
 MODELS = ("coupled", "dem", "cnem")
@@ -74,8 +80,8 @@ def measure(name: str, model: str, radius: str, periods: float, extra: tuple = (
     base = load_scene(name, [f"dem.mean_radius={radius}"])
     th = scene_theory(base)
     lead = [f"regions.dem_lead={LEAD_RADII * base.dem.mean_radius}"] if model == "coupled" else []
-    scene = load_scene(name, [f"model={model}", f"dem.mean_radius={radius}", f"time.duration={periods / th['f0']}"]
-                       + lead + list(extra))
+    scene = load_scene(name, [f"model={model}", f"dem.mean_radius={radius}", f"time.duration={periods / th['f0']}",
+                              f"cnem.h={HC}"] + lead + list(extra))
     tic = time.perf_counter()
     engines = build_engines(scene)
     build = time.perf_counter() - tic
@@ -104,7 +110,7 @@ def _err(v, ref):
 
 def table(rows: list[dict]) -> str:
     lines = [f"Validation beams (paper Fig. 41, Table 7), DEM mean radius {rows[0]['radius'] * 1e3:.3g} mm, "
-             f"L_B = 10 mm, h_B = 5 mm, l = h_B, cubic weights, eps = 0.05; coupled DEM packed from "
+             f"CNEM h_C = {HC}, L_B = 10 mm, h_B = 5 mm, l = h_B, cubic weights, eps = 0.05; coupled DEM packed from "
              f"{LEAD_RADII:g} mean radii before the zone (regions.dem_lead).", "",
              "| beam | model | dofs | mean | theory | error | paper | f0 (Hz) | theory | error | paper "
              "| rel L2 vs own full DEM | same, f0-aligned | rel L2 vs full CNEM | wall (s) |",
@@ -249,14 +255,17 @@ def test_rel_l2_goal_against_own_full_dem():
     assert worst <= 0.02, worst
 
 
-@pytest.mark.xfail(reason="R = 1 mm: the DEM's own bending / torsion errors and the coarse CNEM (h_C = 4 mm, torsion "
-                          "f0 -1.5 %) bound what the coupled beam can reach; see the table", strict=False)
+@pytest.mark.xfail(reason="the coupled torsion beam is too compliant statically (+6 % at R = 1 mm, h_C = 3 mm) "
+                          "though its f0 is within 0.5 %; see the README", strict=False)
 def test_theory_goals_coupled():
-    """The issue's goals: coupled means within 2 % and f0 within 1 % of theory."""
+    """The issue's goals: coupled means within 2 % and f0 within 1 % of theory (Timoshenko's beam for
+    bending: Euler-Bernoulli's is 2 % off for a 3D cylinder of L/D = 5)."""
     if not ROWS:
         pytest.skip("no beam ran in this session")
     for rows in ROWS.values():
         c = rows[0]
-        assert abs(c["f0"] / c["theory_f0"] - 1) < 0.01, (c["scene"], c["f0"])
-        if c["theory_u"] is not None:
-            assert abs(c["u_mean"] / c["theory_u"] - 1) < 0.02, (c["scene"], c["u_mean"])
+        f0_th = c["theory_f0_timoshenko"] or c["theory_f0"]
+        assert abs(c["f0"] / f0_th - 1) < 0.01, (c["scene"], c["f0"], f0_th)
+        u_th = c["theory_u_timoshenko"] or c["theory_u"]
+        if u_th is not None:
+            assert abs(c["u_mean"] / u_th - 1) < 0.02, (c["scene"], c["u_mean"], u_th)
