@@ -352,7 +352,7 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
         clamped |= x[:, 0] < x_lo
     if clamp_right:
         clamped |= x[:, 0] > x_hi
-    loaded = np.flatnonzero(x[:, 0] > L - layer)
+    loaded = np.flatnonzero((x[:, 0] > L - layer) & ~clamped)  # a support past x = L carries no load
     if loaded.size == 0:
         raise SceneError("dem.mean_radius", dem.mean_radius, "small enough that particles lie at the free end")
     ld = scene.load
@@ -364,7 +364,7 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     elif ld.kind == "torque":
         # about the loaded particles' centroid c in (y, z): sum f_i = 0, sum (x_i - c) x f_i = T e_x and
         # so sum x_i x f_i = T e_x too; about the axis instead, a random end slab's offset centroid
-        # makes the shares a net transverse force (tens of N per 10 N m at R = 1 mm) that bends the beam
+        # makes the shares a net transverse force (16 N for the 10 N m of validation-torsion, R = 1 mm)
         r = _section_offsets(x[loaded])
         share = np.cross(np.array([1.0, 0.0, 0.0]), r) / np.sum(r * r)
     if ld.kind == "velocity":
