@@ -17,4 +17,5 @@ def build_engine(scene):
 
 
 def main(args: ParticipantArgs) -> None:
-    run_solver(build_engine(args.scene), args.scene, args.run_id, args.out_dir, listen=args.listen, connect=args.connect)
+    run_solver(lambda: build_engine(args.scene), args.scene, args.run_id, args.out_dir, listen=args.listen,
+               connect=args.connect, role="cnem")

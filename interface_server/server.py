@@ -14,11 +14,11 @@ import time
 
 import numpy as np
 
-from common.errors import ProtocolError, SolverError, TransportTimeout
+from common.errors import ProtocolError, SolverError
 from common.io.results import ResultFile
 from common.transport import protocol as P
 from common.numerics.timestep import choose_dt, n_steps_for
-from common.transport.participant import PROGRESS_PERIOD, ParticipantArgs, StepClock
+from common.transport.participant import PROGRESS_PERIOD, HandshakeWait, ParticipantArgs, StepClock
 from common.transport.session import Transport
 from interface_server.coupling import SideData
 from interface_server.coupling3d import Circle, make_coupler
@@ -52,9 +52,11 @@ def check_conditioning(cond: float, scene) -> None:
                       f"length l > 0 or a larger coupling.eps")
 
 
-def _collect_hellos(tr: Transport, timeout: float) -> dict[str, dict]:
+def _collect_hellos(tr: Transport, settings) -> dict[str, dict]:
+    """Both solvers' hellos: a solver that has not shown up within ``handshake_timeout`` is an error;
+    one whose token is present (building its model) is waited for up to ``setup_timeout``."""
     hellos: dict[str, dict] = {}
-    deadline = time.monotonic() + timeout
+    wait = HandshakeWait(settings)
     while len(hellos) < 2:
         for role in P.SOLVER_ROLES:
             if role in hellos:
@@ -66,9 +68,9 @@ def _collect_hellos(tr: Transport, timeout: float) -> dict[str, dict]:
                     raise ProtocolError(f"hello on {role}'s key from role {hellos[role].get('role')!r}")
                 log.info("hello from %s: %d bridge dofs", role, len(hellos[role]["bridge"]["ids"]))
         tr.check()
-        if time.monotonic() > deadline:
-            missing = [r for r in P.SOLVER_ROLES if r not in hellos]
-            raise TransportTimeout(P.to_interface(missing[0]), timeout, ", ".join(missing) + " (hello)")
+        missing = [r for r in P.SOLVER_ROLES if r not in hellos]
+        if missing:
+            wait.check(tr, missing, P.to_interface(missing[0]), "hello")
         time.sleep(0.005)
     return hellos
 
@@ -95,7 +97,7 @@ def main(args: ParticipantArgs) -> None:
             for role in P.SOLVER_ROLES:
                 tr.subscribe(P.to_interface(role))
             tr.watch(list(P.SOLVER_ROLES))
-            hellos = _collect_hellos(tr, scene.transport.handshake_timeout)
+            hellos = _collect_hellos(tr, scene.transport)
             sides = {r: SideData.from_message(r, hellos[r]["bridge"]) for r in P.SOLVER_ROLES}
             dt = choose_dt(scene, min(s.dt_crit for s in sides.values()))
             n_steps = n_steps_for(scene, dt)

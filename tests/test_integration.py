@@ -224,3 +224,39 @@ def test_uniform_velocity_is_consistent_over_the_processes(tmp_path):
     inter = read_results(run / "interface.h5")
     assert np.max(inter["residual_before"]) < 1e-12  # m/s on 3 m/s: the operators are consistent
     assert np.max(np.abs(read_results(run / "dem.h5")["checkpoints/velocity"] - 3.0)) < 1e-9
+
+
+# The DEM part of the validation beam at R = 1 mm over [60, 100] mm (~1 750 particles): packed
+# from a cold cache it takes ~12 s on the 2-core CI machine, far beyond the 2 s handshake below.
+SLOW_SETUP = ["model=coupled", "geometry.diameter=20mm", "geometry.length=100mm", "dem.mean_radius=1mm",
+              "cnem.h=5mm", "regions.dem_start=60mm", "coupling.L_B=10mm", "coupling.h_B=5mm",
+              "time.duration=2us", "transport.handshake_timeout=2s"]
+
+
+def test_a_solver_setting_up_is_waited_for(tmp_path):
+    """A solver packing on a cold cache is present (its token) but sends its hello only after the
+    handshake timeout: the interface and the CNEM wait for it (setup_timeout), the run ends ok."""
+    run = tmp_path / "run"
+    env = {**os.environ, "BDCOUPLE_CACHE": str(tmp_path / "cold-cache")}
+    sets = [a for o in SLOW_SETUP for a in ("--set", o)]
+    out = bdcouple("run", "validation-tension", *sets, "--run-dir", str(run), "--no-progress", env=env, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    dem = read_results(run / "dem.h5")["attrs"]
+    # the test means something only if the build outlasted the handshake timeout
+    assert dem["build_s"] > 2.0, dem["build_s"]
+    assert dem["status"] == "ok"
+    assert read_results(run / "interface.h5")["attrs"]["status"] == "ok"
+
+
+def test_a_solver_that_never_shows_up_is_named(tmp_path):
+    """An interface alone: after handshake_timeout (2 s) it fails naming both missing solvers."""
+    from common.transport.session import free_tcp_port, local_endpoint
+
+    t0 = time.monotonic()
+    out = bdcouple("interface", "--scene", "validation-tension", *[a for o in SLOW_SETUP for a in ("--set", o)],
+                   "--run-id", "alone", "--out", str(tmp_path), "--listen", local_endpoint(free_tcp_port()),
+                   timeout=120)
+    waited = time.monotonic() - t0
+    assert out.returncode != 0
+    assert "dem, cnem (hello; never showed up)" in out.stderr, out.stderr[-2000:]
+    assert waited < 60  # 2 s plus start-up, not the 6 h setup_timeout

@@ -14,6 +14,7 @@ from common.io.units import parse_quantity
     ("20 mm", "length", 0.02), ("30mm", "length", 0.03), ("72.5 GPa", "pressure", 72.5e9),
     ("0.5 us", "time", 0.5e-6), ("2200 kg/m^3", "density", 2200.0), ("1000 N", "force", 1000.0),
     ("10 N m", "torque", 10.0), (0.17, "dimensionless", 0.17), ("1e-3", "length", 1e-3),
+    ("6 h", "time", 21600.0), ("2 min", "time", 120.0),
 ])
 def test_units_to_si(text, dim, si):
     assert math.isclose(parse_quantity(text, dim), si, rel_tol=1e-12)

@@ -172,8 +172,8 @@ def run_speed_accuracy(out_dir: Path, scene_name: str = SPEED_SCENE, radius: str
     scenes = [(label, load_scene(scene_name, ov), ov) for label, ov in runs]
     # warm-up: one short run per setting builds and caches its packing (and the numba kernels)
     for i, (label, scene, ov) in enumerate(scenes):
-        # a cold packing of 10^4-10^5 spheres takes minutes before the DEM's hello: the warm-up waits for it
-        warm = load_scene(scene_name, ov + ["time.duration=1e-9", "transport.handshake_timeout=10800s"])
+        # a cold packing of 10^4-10^5 spheres takes minutes before the DEM's hello (transport.setup_timeout)
+        warm = load_scene(scene_name, ov + ["time.duration=1e-9"])
         code, d = _launch(warm, out_dir / "warmup" / f"run{i}", False)
         if code:
             raise BdcoupleError(f"warm-up run of '{label}' failed ({d}): {_outcome(code, d)[1]}")

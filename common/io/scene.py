@@ -218,10 +218,15 @@ class Outputs:
 
 @dataclass(frozen=True)
 class Transport:
-    """Messaging timeouts (s)."""
+    """Messaging timeouts (s).
+
+    ``handshake_timeout`` bounds the wait for a peer that has not shown up (no liveliness token);
+    a peer whose token is present is setting up (a cold packing, the critical time step, the
+    coupler) and is waited for up to ``setup_timeout``; ``timeout`` bounds every later message."""
 
     timeout: float = 30.0
     handshake_timeout: float = 120.0
+    setup_timeout: float = 21600.0
 
 
 @dataclass(frozen=True)
@@ -301,7 +306,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
              "allow_unstable": ("bool", "")},
     "outputs": {"interval": ("int", ">=1"), "field_interval": ("int", ">=1"), "checkpoints": ("list", ""),
                 "dir": ("str", "")},
-    "transport": {"timeout": ("time", ">0"), "handshake_timeout": ("time", ">0")},
+    "transport": {"timeout": ("time", ">0"), "handshake_timeout": ("time", ">0"),
+                  "setup_timeout": ("time", ">0")},
 }
 _TOP = {"name", "description", "model", "dim"}
 _LOAD_MAGNITUDE_DIM = {"packet": "length", "step": "force", "transverse": "force", "torque": "torque",

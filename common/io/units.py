@@ -37,6 +37,7 @@ UNITS.update({
     "rad": (1.0, "angle"), "mrad": (1e-3, "angle"), "deg": (math.pi / 180.0, "angle"),
     "1/m": (1.0, "wavenumber"), "1/mm": (1e3, "wavenumber"), "rad/m": (1.0, "wavenumber"), "rad/mm": (1e3, "wavenumber"),
     "%": (0.01, "dimensionless"),
+    "min": (60.0, "time"), "h": (3600.0, "time"),
 })
 
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"

@@ -11,7 +11,7 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -140,14 +140,24 @@ class Recorder:
         self.file.close({"status": status, **attrs})
 
 
-def run_solver(engine: Engine, scene: Scene, run_id: str, out_dir: Path, *, listen=(), connect=()) -> None:
-    """Run one solver process to the end of the scene (coupled: with the interface; else alone)."""
+def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str, out_dir: Path, *,
+               listen=(), connect=(), role: str | None = None) -> None:
+    """Run one solver process to the end of the scene (coupled: with the interface; else alone).
+
+    ``engine`` may be a zero-argument builder (then ``role`` names it): it runs once the transport is
+    open, so the peers see this process's liveliness token while it sets up (a cold packing takes
+    minutes) and wait for it up to ``transport.setup_timeout``, not ``handshake_timeout``."""
     coupled = scene.model == "coupled"
-    role = engine.role
+    role = engine.role if role is None else role
     t_wall = time.perf_counter()
     recorder = None
     with Transport(run_id, role, listen=listen, connect=connect, timeout=scene.transport.timeout) as tr:
         try:
+            if callable(engine) and not hasattr(engine, "predict"):
+                engine = engine()
+                if engine.role != role:
+                    raise ValueError(f"the builder for role {role!r} made a {engine.role!r} engine")
+            setup_s = time.perf_counter() - t_wall
             if coupled:
                 dt, n_steps, bridge_ids, energy_scale = _handshake(tr, engine, scene, run_id)
             else:
@@ -188,7 +198,7 @@ def run_solver(engine: Engine, scene: Scene, run_id: str, out_dir: Path, *, list
                 clock.lap("output")
             if coupled:
                 P.expect(tr.recv(P.to_solver(role)), ("stop",), "interface")
-            recorder.close("ok", wall_time_s=time.perf_counter() - t_wall, **clock.attrs(n_steps))
+            recorder.close("ok", wall_time_s=time.perf_counter() - t_wall, build_s=setup_s, **clock.attrs(n_steps))
         except BaseException as exc:
             if coupled:
                 try:
@@ -208,7 +218,7 @@ def _handshake(tr: Transport, engine: Engine, scene: Scene, run_id: str) -> tupl
     tr.watch(["interface"])
     bridge = engine.bridge_description()
     hello = P.hello(role, run_id, bridge, engine.n_dofs, scene.dim, engine.energy_scale())
-    deadline = time.monotonic() + scene.transport.handshake_timeout
+    wait = HandshakeWait(scene.transport)
     while True:
         tr.publish(P.to_interface(role), hello)
         msg = tr.poll(P.to_solver(role))
@@ -221,8 +231,26 @@ def _handshake(tr: Transport, engine: Engine, scene: Scene, run_id: str) -> tupl
             msg = P.expect(msg, ("setup",), "interface")
             return (float(msg["dt"]), int(msg["n_steps"]), bridge["ids"],
                     float(msg.get("info", {}).get("energy_scale", 0.0)))
-        if time.monotonic() > deadline:
-            raise TransportTimeout(P.to_solver(role), scene.transport.handshake_timeout, "interface (setup)")
+        wait.check(tr, ["interface"], P.to_solver(role), "setup")
+
+
+class HandshakeWait:
+    """The handshake's patience: ``handshake_timeout`` for a peer that has not shown up (no
+    liveliness token), ``setup_timeout`` for one whose token is present (it is setting up)."""
+
+    def __init__(self, transport_settings):
+        self.t0 = time.monotonic()
+        self.handshake = float(transport_settings.handshake_timeout)
+        self.setup = float(transport_settings.setup_timeout)
+
+    def check(self, tr: Transport, waiting_for: list[str], topic: str, what: str) -> None:
+        """Raise TransportTimeout if the wait for ``waiting_for``'s ``what`` message is over."""
+        waited = time.monotonic() - self.t0
+        absent = [r for r in waiting_for if r not in tr.alive()]
+        if absent and waited > self.handshake:
+            raise TransportTimeout(topic, self.handshake, ", ".join(absent) + f" ({what}; never showed up)")
+        if waited > self.setup:
+            raise TransportTimeout(topic, self.setup, ", ".join(waiting_for) + f" ({what}; present, still setting up)")
 
 
 class ParticipantArgs:
