@@ -288,9 +288,11 @@ def _section_offsets(x: np.ndarray) -> np.ndarray:
 
 def section_rotation(x: np.ndarray, u: np.ndarray) -> float:
     """Least-squares rotation about x (rad) of points x (k, 3) displaced by u (k, 3): sum (r x u)_x / sum |r|^2,
-    r the offsets from the points' centroid in the section, so that a translation reads 0."""
+    r the offsets from the points' centroid in the section, so that a translation reads 0; NaN when
+    the points have no extent in the section (one point: no rotation to read)."""
     r = _section_offsets(x)
-    return float(np.cross(r, u)[:, 0].sum() / np.sum(r * r))
+    j = float(np.sum(r * r))
+    return float(np.cross(r, u)[:, 0].sum() / j) if j > 0.0 else math.nan
 
 
 def largest_bonded_component(n: int, pairs: np.ndarray) -> np.ndarray:

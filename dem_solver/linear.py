@@ -79,15 +79,21 @@ def _arm(beam) -> np.ndarray:
     return arm
 
 
-def end_load(beam, direction: int) -> np.ndarray:
-    """Unit force along axis ``direction`` shared equally by the loaded particles at their face
-    points (forces plus the couples (L - x_i) e_x x f_i, as the beam applies it), (6 n,)."""
+def _face_load(beam, share: np.ndarray) -> np.ndarray:
+    """Forces ``share`` (k, 3) on the loaded particles acting at their face points: the forces plus
+    the couples (L - x_i) e_x x f_i, as the beam applies its load, (6 n,)."""
     f = np.zeros((beam.state.n, 6))
-    share = np.zeros((beam.loaded.size, 3))
-    share[:, direction] = 1.0 / beam.loaded.size
     f[beam.loaded, :3] = share
     f[beam.loaded, 3:] = np.cross(_arm(beam), share)
     return f.reshape(-1)
+
+
+def end_load(beam, direction: int) -> np.ndarray:
+    """Unit force along axis ``direction`` shared equally by the loaded particles at their face
+    points, (6 n,)."""
+    share = np.zeros((beam.loaded.size, 3))
+    share[:, direction] = 1.0 / beam.loaded.size
+    return _face_load(beam, share)
 
 
 def face_response(beam, u: np.ndarray) -> dict:
@@ -101,13 +107,10 @@ def face_response(beam, u: np.ndarray) -> dict:
 
 def static_response(beam, lin: LinearBeam | None = None) -> float:
     """The free-end response along the scene's load (m or rad) per unit load magnitude: the beam's
-    own load shares and face couples (``load_dir``, ``load_couple``) applied statically."""
+    own load shares (``load_dir``) at the face points, applied statically."""
     from common.numerics.beam_theory import response_along_load
     lin = lin or linearise(beam)
-    f = np.zeros((beam.state.n, 6))
-    f[beam.loaded, :3] = beam.load_dir
-    f[beam.loaded, 3:] = np.cross(_arm(beam), beam.load_dir)
-    r = face_response(beam, lin.solve(f.reshape(-1)))
+    r = face_response(beam, lin.solve(_face_load(beam, beam.load_dir)))
     return float(response_along_load(beam.scene.load.kind, r["displacement"][None, :], np.array([r["rotation"]]))[0])
 
 
