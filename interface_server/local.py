@@ -14,6 +14,7 @@ import numpy as np
 from common.errors import SceneError
 from common.io.scene import Scene
 from common.numerics.timestep import choose_dt, n_steps_for
+from common.transport.participant import check_energy
 from interface_server.coupling import Coupler, SideData
 from interface_server.coupling3d import Coupler3D
 from interface_server.server import build_coupler, check_conditioning
@@ -55,6 +56,8 @@ def run_local(scene: Scene, engines: dict, n_steps: int | None = None, record_ev
     for e in engines.values():
         e.start(dt)
     run = LocalRun(dt, n, coupler, {r: [e.sample()] for r, e in engines.items()})
+    # blow-up detection as in the processes: the coupled run's scale covers energy passed across
+    e_ref = max(sum(e.energy_scale() for e in engines.values()), 1e-300)
     for step in range(1, n + 1):
         v = {r: e.predict() for r, e in engines.items()}
         if coupled:
@@ -72,6 +75,7 @@ def run_local(scene: Scene, engines: dict, n_steps: int | None = None, record_ev
         if step % record_every == 0 or step == n:
             for r, e in engines.items():
                 run.samples[r].append(e.sample())
+                check_energy(r, run.samples[r][-1], e_ref, step)
     return run
 
 

@@ -102,6 +102,18 @@ def test_tension_step_energy_and_constraint():
     assert np.all(np.isfinite(run.series("dem", "free_end/displacement")))
 
 
+def test_unstable_local_run_is_reported():
+    """dt at 3x the coupled critical step (on purpose): the in-process run stops with the processes'
+    blow-up message within its 400 steps instead of returning NaN histories."""
+    from common.errors import SolverError
+
+    _, e = engines([])
+    dt_crit = min(x.critical_dt() for x in e.values())
+    scene, e = engines([f"time.dt={3 * dt_crit}", "time.allow_unstable=true"])
+    with pytest.raises(SolverError, match="blow-up detected at step"):
+        run_local(scene, e, n_steps=400)
+
+
 @pytest.mark.integration
 def test_coupled_run_over_processes(tmp_path):
     """(c) The same scene over the real processes: exit 0 and the three results files."""

@@ -88,6 +88,16 @@ class StepClock:
         return out
 
 
+def check_energy(role: str, sample: dict, e_ref: float, n: int) -> None:
+    """Raise SolverError if a sample's kinetic + internal energy is not finite or exceeds
+    BLOWUP_FACTOR times the larger of ``e_ref`` (J) and the external work done so far."""
+    e = sample["energy/kinetic"] + sample["energy/internal"]
+    ref = max(e_ref, abs(sample["energy/external_work"]))
+    if not math.isfinite(e) or e > BLOWUP_FACTOR * ref:
+        raise SolverError(f"{role}: blow-up detected at step {n} (t = {sample['time']:.4g} s): "
+                          f"energy {e:.4g} J against {ref:.4g} J at most expected; the time step is unstable")
+
+
 class Recorder:
     """Writes an engine's samples to its results file at the scene's intervals, and watches for blow-up."""
 
@@ -128,12 +138,11 @@ class Recorder:
         if n % self.interval and not last:
             return
         s = self.engine.sample()
-        e = s["energy/kinetic"] + s["energy/internal"]
-        ref = max(self.e_ref, abs(s["energy/external_work"]))
-        if not math.isfinite(e) or e > BLOWUP_FACTOR * ref:
+        try:
+            check_energy(self.engine.role, s, self.e_ref, n)
+        except SolverError:
             self.file.flush()
-            raise SolverError(f"{self.engine.role}: blow-up detected at step {n} (t = {s['time']:.4g} s): "
-                              f"energy {e:.4g} J against {ref:.4g} J at most expected; the time step is unstable")
+            raise
         self._write(s, self.engine.fields() if (n % self.field_interval == 0 or last) else None)
 
     def close(self, status: str, **attrs) -> None:
