@@ -166,7 +166,7 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
                 engine = engine()
                 if engine.role != role:
                     raise ValueError(f"the builder for role {role!r} made a {engine.role!r} engine")
-            setup_s = time.perf_counter() - t_wall
+            build_s = time.perf_counter() - t_wall
             if coupled:
                 dt, n_steps, bridge_ids, energy_scale = _handshake(tr, engine, scene, run_id)
             else:
@@ -207,7 +207,7 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
                 clock.lap("output")
             if coupled:
                 P.expect(tr.recv(P.to_solver(role)), ("stop",), "interface")
-            recorder.close("ok", wall_time_s=time.perf_counter() - t_wall, build_s=setup_s, **clock.attrs(n_steps))
+            recorder.close("ok", wall_time_s=time.perf_counter() - t_wall, build_s=build_s, **clock.attrs(n_steps))
         except BaseException as exc:
             if coupled:
                 try:
