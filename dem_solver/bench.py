@@ -31,42 +31,6 @@ def _cylinder_packing(n: int):
     return pack(Cylinder(length=5 * D, diameter=D), n_particles=n, seed=0, bond_gap=0.01, progress=False)
 
 
-_PROBE: dict = {}
-
-
-def kernel_rate(seconds: float = 0.5, side: int = 16) -> float:
-    """This machine's bond-kernel speed now, M bond updates/s: the serial kernel on a cubic lattice of
-    side**3 touching spheres bonded to their 6 neighbours (no packing, the same arrays every call),
-    timed over at least ``seconds``. A study measuring wall-time ratios runs it around each run: the
-    speed of a shared machine drifts by tens of percent within minutes."""
-    from dem_solver.bonds import BondForceField
-    from dem_solver.state import BondSet, ParticleState
-
-    if side not in _PROBE:
-        r = 1e-3
-        g = np.arange(side)
-        x = 2 * r * np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3).astype(float)
-        idx = np.arange(side**3).reshape(side, side, side)
-        pairs = np.concatenate([np.column_stack([idx[:-1].ravel(), idx[1:].ravel()]),
-                                np.column_stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()]),
-                                np.column_stack([idx[:, :, :-1].ravel(), idx[:, :, 1:].ravel()])])
-        state = ParticleState.from_spheres(x, r, 2500.0)
-        # a small uniform stretch, so that the bonds carry force
-        state.x *= 1.0 + 1e-4
-        bonds = BondSet.from_positions(x, np.full(x.shape[0], r), pairs.astype(np.int64), 1e10, 0.7, 0.3)
-        _PROBE[side] = (state, BondForceField(bonds, state.n))
-    state, field = _PROBE[side]
-    f, t = np.zeros((state.n, 3)), np.zeros((state.n, 3))
-    field.forces(state.x, state.q, f, t)  # compiled / loaded from the cache
-    calls, t0 = 0, time.perf_counter()
-    while True:
-        field.forces(state.x, state.q, f, t)
-        calls += 1
-        elapsed = time.perf_counter() - t0
-        if elapsed >= seconds:
-            return calls * field.bonds.m / elapsed / 1e6
-
-
 def _measure_one(n: int, steps: int) -> dict:
     from dem_solver import integrator as vv
     from dem_solver.state import BondSet, ParticleState

@@ -42,24 +42,6 @@ def test_speed_table_ratios():
     assert "| full DEM | 10 | 100 | 40.0 | 1.00x | 0.00 % |" in table
 
 
-def test_speed_table_at_the_reference_machine_speed():
-    """A coupled run 4x faster in wall time while the machine ran twice as fast is 2x faster at the
-    reference's machine speed; the spread of the probes is reported."""
-    rows = [_row("full DEM", "dem", 40.0, 0.0), _row("coupled", "coupled", 10.0, 0.015)]
-    rows[0].machine, rows[1].machine = [5.0, 5.0], [9.0, 11.0]
-    table = format_speed_table(rows, "beam")
-    assert "| 4.00x | 1.50 % |" in table and "| 9.00 / 11.00 | 2.00x |" in table
-    assert "5.00-11.00 M bond updates/s (120 % apart)" in table
-
-
-def test_kernel_rate_probe():
-    """The machine probe times the real bond kernel: a positive, finite rate (M bond updates/s)."""
-    from dem_solver.bench import kernel_rate
-
-    rate = kernel_rate(0.05, side=6)
-    assert math.isfinite(rate) and rate > 0
-
-
 @pytest.mark.parametrize("scene_name", ["validation-tension", "paper-beam"])
 def test_speed_settings_are_valid_scenes(scene_name):
     """Every run of the study loads (the overrides fit the scene), the coupled DEM covers less than the

@@ -148,15 +148,6 @@ class SpeedRow:
     f0_err: float | None
     overhead: float | None
     split: dict = field(default_factory=dict)
-    machine: list = field(default_factory=list)  # bond-kernel speed (M bond updates/s) before and after the run
-
-    @property
-    def machine_speed(self) -> float | None:
-        """The machine's mean probed speed around the run, M bond updates/s (None if not probed)."""
-        return float(np.mean(self.machine)) if self.machine else None
-
-
-PROBE_SECONDS = 2.0  # s of bond-kernel timing before and after each run (machine drift)
 
 
 def speed_accuracy_runs(radius: str | None, scene_name: str = SPEED_SCENE) -> list[tuple[str, list[str]]]:
@@ -186,17 +177,13 @@ def run_speed_accuracy(out_dir: Path, scene_name: str = SPEED_SCENE, radius: str
         code, d = _launch(warm, out_dir / "warmup" / f"run{i}", False)
         if code:
             raise BdcoupleError(f"warm-up run of '{label}' failed ({d}): {_outcome(code, d)[1]}")
-    from dem_solver.bench import kernel_rate
-
     rows: list[SpeedRow] = []
     dirs = []
     for i, (label, scene, ov) in enumerate(scenes):
         log.info("speed-accuracy: %s", label)
-        before = kernel_rate(PROBE_SECONDS)
         t0 = time.perf_counter()
         code, d = _launch(scene, out_dir / f"run{i}", progress)
         wall = time.perf_counter() - t0
-        machine = [before, kernel_rate(PROBE_SECONDS)]
         if code:
             raise BdcoupleError(f"run '{label}' failed ({d}): {_outcome(code, d)[1]}")
         s = _summary(d)
@@ -209,7 +196,7 @@ def run_speed_accuracy(out_dir: Path, scene_name: str = SPEED_SCENE, radius: str
                              int(n_part) if n_part is not None else None, None,
                              _rel(s.get("u_mean"), s.get("theory_u_mean")), _rel(s.get("f0"), s.get("theory_f0")),
                              ts.get("coupling_overhead_fraction"),
-                             {k: v for k, v in ts.items() if isinstance(v, dict)}, machine))
+                             {k: v for k, v in ts.items() if isinstance(v, dict)}))
         dirs.append(d)
     ref = next(i for i, r in enumerate(rows) if r.model == "dem")
     t_ref, y_ref = free_end_history(dirs[ref])
@@ -233,31 +220,19 @@ def _pct(x, digits=2):
 def format_speed_table(rows: list[SpeedRow], scene_name: str) -> str:
     ref = next(r for r in rows if r.model == "dem")
     front = set(pareto_front([r.wall_s for r in rows], [max(r.rel_l2, 1e-6) for r in rows]))
-    probed = all(r.machine for r in rows)
     lines = [f"# Speed against accuracy: {scene_name}", "",
              "Error: relative L2 of the free-end history against the full-DEM run; wall: the whole run "
              "(process start-up, set-up, stepping, output) with the packings cached; speed-up: full-DEM wall / wall; "
-             "overhead: the share of the coupled step the interface and the messaging take (the slower solver's wait)."
-             + (" Machine: the serial bond kernel's speed on a fixed lattice just before and after the run "
-                "(dem_solver.bench.kernel_rate); at the reference's speed: the speed-up had the machine run as fast "
-                "as around the full DEM (speed-up x reference's machine speed / this run's)." if probed else ""),
+             "overhead: the share of the coupled step the interface and the messaging take (the slower solver's wait).",
              "",
              "| run | particles | steps | wall (s) | speed-up | rel L2 vs full DEM | u_mean vs theory | f0 vs theory "
-             "| overhead | Pareto |" + (" machine (M bond/s) | speed-up at the reference's speed |" if probed else ""),
-             "|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if probed else "")]
+             "| overhead | Pareto |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for i, r in enumerate(rows):
         ovh = "–" if r.overhead is None else f"{100 * r.overhead:.1f} %"
-        line = (f"| {r.label} | {r.particles if r.particles is not None else '–'} | {r.steps} | {r.wall_s:.1f} | "
-                f"{ref.wall_s / r.wall_s:.2f}x | {100 * r.rel_l2:.2f} % | {_pct(r.u_mean_err)} | "
-                f"{_pct(r.f0_err)} | {ovh} | {'yes' if i in front else ''} |")
-        if probed:
-            line += (f" {r.machine[0]:.2f} / {r.machine[1]:.2f} | "
-                     f"{ref.wall_s / r.wall_s * ref.machine_speed / r.machine_speed:.2f}x |")
-        lines.append(line)
-    if probed:
-        speeds = [m for r in rows for m in r.machine]
-        lines += ["", f"Machine speed over the study: {min(speeds):.2f}-{max(speeds):.2f} M bond updates/s "
-                      f"({100 * (max(speeds) / min(speeds) - 1):.0f} % apart)."]
+        lines.append(f"| {r.label} | {r.particles if r.particles is not None else '–'} | {r.steps} | {r.wall_s:.1f} | "
+                     f"{ref.wall_s / r.wall_s:.2f}x | {100 * r.rel_l2:.2f} % | {_pct(r.u_mean_err)} | "
+                     f"{_pct(r.f0_err)} | {ovh} | {'yes' if i in front else ''} |")
     lines += ["", "Time split per process (ms per step; share of the step loop):", ""]
     for r in rows:
         parts = []
