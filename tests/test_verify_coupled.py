@@ -255,8 +255,8 @@ def test_rel_l2_goal_against_own_full_dem():
     assert worst <= 0.02, worst
 
 
-@pytest.mark.xfail(reason="the coupled torsion beam is too compliant statically (+6 % at R = 1 mm, h_C = 3 mm) "
-                          "though its f0 is within 0.5 %; see the README", strict=False)
+@pytest.mark.xfail(reason="the coupled torsion beam's mean is +2.61 % at R = 1 mm, h_C = 3 mm (its full DEM "
+                          "+4.30 %), though every f0 is within 0.5 %; see the README", strict=False)
 def test_theory_goals_coupled():
     """The issue's goals: coupled means within 2 % and f0 within 1 % of theory (Timoshenko's beam for
     bending: Euler-Bernoulli's is 2 % off for a 3D cylinder of L/D = 5)."""
