@@ -341,6 +341,11 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
         pairs = pairs[keep[pairs[:, 0]] & keep[pairs[:, 1]]]
         x, radius, pairs = x[keep], radius[keep], new_index[pairs]
         log.info("dropped %d particles outside the bonded body (%d of them unbonded)", int((~keep).sum()), n_free)
+    if scene.model == "coupled":
+        # the bonds of the bridge particles first, as one block: the split step's two bond passes
+        # (predict / predict_rest) then stream two contiguous ranges instead of interleaved subsets
+        first, rest = bonds_touching(pairs, _bridge_particles(scene, x), x.shape[0])
+        pairs = pairs[np.concatenate([first, rest])]
     volume = domain.volume
     density = mat.rho * volume / float(np.sum(4.0 / 3.0 * math.pi * radius**3))
     state = ParticleState.from_spheres(x, radius, density)
@@ -396,13 +401,19 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
                   load_dir=share, checkpoints=cps, x0=x.copy(), **weights)
 
 
+def _bridge_particles(scene: Scene, x: np.ndarray) -> np.ndarray:
+    """The bridge dofs (int64, increasing): centres in [b0, b1 + 2 R_mean] (their support meets the zone)."""
+    b0, b1 = scene.bridge
+    return np.flatnonzero((x[:, 0] >= b0) & (x[:, 0] <= b1 + 2.0 * scene.dem.mean_radius)).astype(np.int64)
+
+
 def _bridge_weights(scene: Scene, x: np.ndarray, pairs: np.ndarray) -> dict:
     """The DEM's bridging-domain weights alpha_D = 1 - alpha(s), s = (x - b0) / L_B.
 
     Particle masses, inertias and loads at the centre, bonds at the bond midpoint
     (action = reaction, energy conserving: PHYSICS.md section 3). The DEM lies in
     [b0, L], so s is clipped below at 0 (a centre can only sit on b0 by round-off).
-    Bridge dofs: centres in [b0, b1 + 2 R_mean] (their support meets the zone).
+    Bridge dofs: :func:`_bridge_particles`.
     """
     from common.numerics.weights import continuum_weight
 
@@ -414,6 +425,5 @@ def _bridge_weights(scene: Scene, x: np.ndarray, pairs: np.ndarray) -> dict:
         return 1.0 - continuum_weight(s, cp.weight, cp.eps, cp.alpha)
 
     xm = 0.5 * (x[pairs[:, 0], 0] + x[pairs[:, 1], 0])
-    bridge = np.flatnonzero((x[:, 0] >= b0) & (x[:, 0] <= b1 + 2.0 * scene.dem.mean_radius))
-    return {"w_particle": alpha_d(x[:, 0]), "w_bond": alpha_d(xm), "bridge": bridge.astype(np.int64),
+    return {"w_particle": alpha_d(x[:, 0]), "w_bond": alpha_d(xm), "bridge": _bridge_particles(scene, x),
             "in_zone": (x[:, 0] >= b0) & (x[:, 0] <= b1), "bond_in_zone": (xm >= b0) & (xm <= b1)}

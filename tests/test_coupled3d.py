@@ -69,6 +69,45 @@ def test_weights_and_partition():
     assert math.isclose(e_n.sum() + e_s.sum(), 0.5 * u.ravel() @ (c.K @ u.ravel()), rel_tol=1e-10)
 
 
+def test_bridge_bonds_come_first(monkeypatch):
+    """The coupled DEM stores the bonds of its bridge particles first: the split step's two bond
+    passes are the contiguous ranges [0, m1) and [m1, m), the bonds are those of the packing in
+    its own order (same pairs, rest lengths, stiffnesses and weights, reordered), and a step gives
+    bit for bit the positions of the unreordered build (each particle's bonds are summed in the
+    same order)."""
+    import dem_solver.beam3d as beam3d
+
+    scene, e = engines([])
+    d = e["dem"]
+    with monkeypatch.context() as mp:  # the same build with the reordering switched off
+        mp.setattr(beam3d, "bonds_touching",
+                   lambda pairs, particles, n: (np.arange(len(pairs), dtype=np.int64), np.zeros(0, np.int64)))
+        plain = build_dem(scene)
+    dt = 0.5 * d.critical_dt()
+    d.start(dt)
+    plain.start(dt)
+    first, rest = d._split
+    m = d.bonds.m
+    assert first.size and rest.size
+    assert np.array_equal(first, np.arange(first.size)) and np.array_equal(rest, np.arange(first.size, m))
+    touches = np.isin(d.bonds.pairs, d.bridge).any(axis=1)
+    assert touches[:first.size].all() and not touches[first.size:].any()
+    assert not np.array_equal(plain._split[0], np.arange(first.size))  # the packing's order interleaves them
+    ka = np.lexsort((d.bonds.pairs[:, 1], d.bonds.pairs[:, 0]))
+    kb = np.lexsort((plain.bonds.pairs[:, 1], plain.bonds.pairs[:, 0]))
+    assert np.array_equal(d.bonds.pairs[ka], plain.bonds.pairs[kb])
+    for name in ("L0", "EA", "EI", "GJ"):
+        assert np.array_equal(getattr(d.bonds, name)[ka], getattr(plain.bonds, name)[kb]), name
+    assert np.array_equal(d.w_bond[ka], plain.w_bond[kb])
+    g = np.random.default_rng(3).standard_normal((d.bridge.size, 3))
+    for _ in range(20):
+        for eng in (d, plain):
+            eng.predict()
+            eng.predict_rest()
+            eng.correct(g)
+    assert np.array_equal(d.state.x, plain.state.x) and np.array_equal(d.state.v, plain.state.v)
+
+
 def test_uniform_velocity_is_consistent():
     """(a) Both models at 1 m/s along x: residual ~ round-off, velocities stay uniform."""
     scene, e = engines(VELOCITY)
