@@ -55,6 +55,8 @@ def test_speed_settings_are_valid_scenes(scene_name):
         sc = load_scene(scene_name, ov)
         lo, hi = sc.dem_extent
         assert 0 < lo < hi == sc.geometry.length
+    if scene_name == "validation-tension":  # the continuum of the full CNEM and the coupled runs alike
+        assert {load_scene(scene_name, ov).cnem.h for _, ov in runs[1:]} == {2.5e-3}
     with pytest.raises(BdcoupleError, match="not 'notched-beam'"):
         speed_accuracy_runs(None, "notched-beam")
 

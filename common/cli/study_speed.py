@@ -57,6 +57,12 @@ PAPER_BEAM_SETTINGS = (
     ("coupled, DEM on [10, 20] mm, L_B 2 mm", ["regions.dem_start=10mm", "coupling.L_B=2mm"]),
 )
 SCENE_SETTINGS = {"validation-tension": COUPLED_SETTINGS, "paper-beam": PAPER_BEAM_SETTINGS}
+# Overrides of every run of a scene (the full CNEM's and the coupled runs' continuum). The validation
+# beam's 4 mm CNEM disperses the step's higher modes: full CNEM against the R = 0.4 mm full DEM 2.48 /
+# 1.69 / 1.40 / 1.04 % rel L2 at h_C = 4 / 3 / 2.5 / 2 mm (u_mean -0.10 / -0.67 / -0.66 / -0.51 %), the
+# paper's coupled setting 2.93 / 2.23 / 1.99 % at 4 / 3 / 2.5 mm; its CNEM at 2.5 mm (2 368 nodes, ~6 ms
+# a step) still steps beside the coupled DEM (~17 ms).
+SCENE_BASE = {"validation-tension": ["cnem.h=2.5mm"], "paper-beam": []}
 
 
 # ----------------------------------------------------------------------------- shared helpers
@@ -154,7 +160,7 @@ def speed_accuracy_runs(radius: str | None, scene_name: str = SPEED_SCENE) -> li
     """(label, overrides) of the study's runs on ``scene_name``: full DEM, full CNEM, its coupled settings."""
     if scene_name not in SCENE_SETTINGS:
         raise BdcoupleError(f"speed-accuracy has coupled settings for {sorted(SCENE_SETTINGS)}, not '{scene_name}'")
-    base = [f"dem.mean_radius={radius}"] if radius else []
+    base = list(SCENE_BASE[scene_name]) + ([f"dem.mean_radius={radius}"] if radius else [])
     runs = [("full DEM", base + ["model=dem"]), ("full CNEM", base + ["model=cnem"])]
     lead = f"regions.dem_lead={3 * load_scene(scene_name, base).dem.mean_radius!r}"
     runs += [(label, base + ["model=coupled"] + [lead if o == LEAD_3R else o for o in ov])
