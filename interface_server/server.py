@@ -17,6 +17,7 @@ import numpy as np
 from common.errors import ProtocolError, SolverError
 from common.io.results import ResultFile
 from common.transport import protocol as P
+from common.transport.affinity import place
 from common.numerics.timestep import choose_dt, n_steps_for
 from common.transport.participant import PROGRESS_PERIOD, HandshakeWait, ParticipantArgs, StepClock
 from common.transport.session import Transport
@@ -113,12 +114,14 @@ def main(args: ParticipantArgs) -> None:
             log.info("dt = %.4g s (critical: dem %.4g s, cnem %.4g s), %d steps, Cond(A) = %.4g",
                      dt, sides["dem"].dt_crit, sides["cnem"].dt_crit, n_steps, coupler.cond_A)
 
+            placed = place("interface", scene.transport.affinity, scene.dim)
+            log.info("interface: %s", placed)
             out = ResultFile(args.out_dir / "interface.h5", "interface", {
                 "role": "interface", "run_id": args.run_id, "dt": dt, "n_steps": n_steps, "model": scene.model,
                 "dim": scene.dim, "cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
                 "h_B": float(np.diff(coupler.x_B).mean()) if scene.dim == 1 else float(coupler.h_B), "l": coupler.l, "L_B": cp.L_B,
                 "dt_crit_dem": sides["dem"].dt_crit, "dt_crit_cnem": sides["cnem"].dt_crit,
-                "setup_s": setup_s, "scene": scene.text})
+                "setup_s": setup_s, "affinity": placed, "scene": scene.text})
             out.static("mediator/x", coupler.x_B)
             for name in ("time", "residual", "residual_before", "lambda_norm"):
                 out.series(name)

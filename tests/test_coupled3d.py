@@ -13,6 +13,7 @@ mediator nodes: each engine builds in ~1 s, a coupled step takes ~3 ms in proces
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -169,5 +170,12 @@ def test_coupled_run_over_processes(tmp_path):
     assert itf["attrs"]["status"] == "ok" and itf["attrs"]["dim"] == 3
     assert np.max(itf["residual"]) < 1e-8
     assert itf["multipliers/lambda"].shape[1:] == (itf["attrs"]["n_mediator"], 3)
+    # transport.affinity = auto: a 3D run the launcher started gives the DEM's stepping thread a core
+    dem = read_results(run / "dem.h5")
+    if len(os.sched_getaffinity(0)) >= 2:
+        cpus = sorted(os.sched_getaffinity(0))
+        assert dem["attrs"]["affinity"] == (f"affinity: stepping thread on CPU {cpus[-1]}, the other threads on "
+                                            f"{cpus[:-1]}"), dem["attrs"]["affinity"]
+        assert itf["attrs"]["affinity"].startswith(f"affinity: all threads on CPUs {cpus[:-1]}")
     report(f"processes: {itf['attrs']['n_steps']} steps, wall {itf['attrs']['wall_time_s']:.2f} s, "
            f"max residual {np.max(itf['residual']):.3g} m/s")

@@ -22,6 +22,7 @@ from common.errors import BdcoupleError, ParticipantDied
 from common.io.results import read_results, write_run_index
 from common.io.scene import Scene, loads_scene
 from common.transport import protocol as P
+from common.transport.affinity import SAME_HOST_ENV
 from common.transport.session import Transport, free_tcp_port, local_endpoint
 
 log = logging.getLogger(__name__)
@@ -131,7 +132,7 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
                 log_path = run_dir / "logs" / f"{role}.log"
                 with open(log_path, "wb") as fh:
                     proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                            env={**os.environ, "PYTHONUNBUFFERED": "1", SAME_HOST_ENV: "1"})
                 children.append(Child(role, proc, log_path))
                 log.debug("started %s: %s", role, " ".join(cmd))
             while True:

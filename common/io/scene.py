@@ -222,11 +222,13 @@ class Transport:
 
     ``handshake_timeout`` bounds the wait for a peer that has not shown up (no liveliness token);
     a peer whose token is present is setting up (a cold packing, the critical time step, the
-    coupler) and is waited for up to ``setup_timeout``; ``timeout`` bounds every later message."""
+    coupler) and is waited for up to ``setup_timeout``; ``timeout`` bounds every later message.
+    ``affinity``: the processes' CPU placement on a host (:mod:`common.transport.affinity`)."""
 
     timeout: float = 30.0
     handshake_timeout: float = 120.0
     setup_timeout: float = 21600.0
+    affinity: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -307,7 +309,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "outputs": {"interval": ("int", ">=1"), "field_interval": ("int", ">=1"), "checkpoints": ("list", ""),
                 "dir": ("str", "")},
     "transport": {"timeout": ("time", ">0"), "handshake_timeout": ("time", ">0"),
-                  "setup_timeout": ("time", ">0")},
+                  "setup_timeout": ("time", ">0"), "affinity": ("choice:auto,none,dem-core", "")},
 }
 _TOP = {"name", "description", "model", "dim"}
 _LOAD_MAGNITUDE_DIM = {"packet": "length", "step": "force", "transverse": "force", "torque": "torque",

@@ -20,6 +20,7 @@ from common.numerics.timestep import choose_dt, n_steps_for
 from common.io.results import ResultFile
 from common.io.scene import Scene
 from common.transport import protocol as P
+from common.transport.affinity import place
 from common.transport.session import Transport
 
 log = logging.getLogger(__name__)
@@ -176,7 +177,12 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
             engine.start(dt)
             log.info("%s: %d dofs, dt = %.4g s, %d steps%s", role, engine.n_dofs, dt, n_steps,
                      "" if not coupled else f", {len(bridge_ids)} bridge dofs")
-            recorder = Recorder(out_dir / f"{role}.h5", engine, scene, run_id, dt, n_steps, {}, energy_scale)
+            placed = "affinity: uncoupled, left to the scheduler"
+            if coupled:  # the transport's threads are running: place them and this (stepping) thread
+                placed = place(role, scene.transport.affinity, scene.dim)
+                log.info("%s: %s", role, placed)
+            recorder = Recorder(out_dir / f"{role}.h5", engine, scene, run_id, dt, n_steps, {"affinity": placed},
+                                energy_scale)
             nb = len(bridge_ids) if coupled else 0  # from the handshake: the description (dt_crit) is costly in 3D
             last_progress = 0.0
             clock = StepClock(("compute", "overlap", "exchange", "output"))
