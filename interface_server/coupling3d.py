@@ -549,11 +549,7 @@ class Coupler3D:
         else:
             self.A = self._A(l, False)
             self._A_solve = self.A
-        try:
-            self._lu = spla.splu(self._A_solve)
-        except RuntimeError as exc:  # singular
-            raise SolverError(f"the coupling matrix A is singular ({exc}); check h_B against the dof spacings") \
-                from None
+        self._lu = factorize(self._A_solve)
 
     def condition(self, l: float) -> float:
         """Cond(A) (paper eq. 77) for junction length ``l`` (m) on this mediator and quadrature
@@ -613,6 +609,46 @@ class Coupler3D:
                                         / self.volumes[:, None])))
         return {"g_cnem": g_c, "g_dem": g_d, "lambda": lam,
                 "residual_before": float(np.max(np.abs(r / self.volumes[:, None]))), "residual": after}
+
+
+# Density of A above which the per-step solve uses a dense Cholesky factor: on a mediator of a few
+# hundred nodes A fills up (82 % of its entries for the default scene's 690 nodes) and the sparse LU's
+# factors hold more numbers than the dense triangle; measured there, one solve with 3 right-hand sides:
+# splu 2.9 ms (L + U 439 695 nonzeros), dense Cholesky 1.55 ms, both to 7e-15 of each other.
+DENSE_FILL = 0.25
+
+
+class _DenseCholesky:
+    """A dense Cholesky factor with the ``solve`` of scipy's SuperLU (1 or 2-D right-hand sides)."""
+
+    def __init__(self, A: np.ndarray):
+        import scipy.linalg as sla
+
+        self._sla = sla
+        self._c = sla.cho_factor(A, lower=True, check_finite=False)
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        return self._sla.cho_solve(self._c, rhs, check_finite=False)
+
+
+def factorize(A: sp.spmatrix):
+    """The factorisation of the symmetric positive semi-definite coupling matrix A used every step:
+    dense Cholesky when A is denser than DENSE_FILL, else (or when round-off makes the Cholesky of
+    a numerically singular A break down: Cond(A) then says why, server.check_conditioning) a sparse
+    LU. Raises SolverError when the LU finds A exactly singular."""
+    n = A.shape[0]
+    if n and A.nnz > DENSE_FILL * n * n:
+        import scipy.linalg as sla
+
+        try:
+            return _DenseCholesky(A.toarray())
+        except (sla.LinAlgError, ValueError):  # not positive definite to working precision
+            log.debug("dense Cholesky of A broke down; sparse LU instead")
+    try:
+        return spla.splu(sp.csc_matrix(A))
+    except RuntimeError as exc:  # singular
+        raise SolverError(f"the coupling matrix A is singular ({exc}); check h_B against the dof spacings") \
+            from None
 
 
 def sparse_condition(A: sp.spmatrix, *, rtol: float = 1e-10) -> float:

@@ -83,3 +83,29 @@ def test_cond_grows_as_eps_shrinks(geometry, tmp_path):
     assert conds[2] > 2 * conds[0]
     assert "| 0.0005 | coarse |" in format_cond_eps(rows)
     assert plot_cond_eps(rows, tmp_path / "cond_eps.png").stat().st_size > 10_000
+
+
+def test_dense_factor_solves_as_the_sparse_lu():
+    """A coupling-like SPD matrix (0.5 dt C M^-1 C^T) denser than DENSE_FILL takes the dense Cholesky,
+    a sparse one the LU; both solve it to round-off; a rank-deficient one still gets the LU's verdict."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from common.errors import SolverError
+    from interface_server.coupling3d import DENSE_FILL, _DenseCholesky, factorize
+
+    rng = np.random.default_rng(7)
+    C = sp.random(60, 400, density=0.3, random_state=rng) + sp.eye(60, 400)
+    A = sp.csc_matrix(C @ sp.diags(rng.uniform(1, 2, 400)) @ C.T)
+    assert A.nnz > DENSE_FILL * 60 * 60
+    rhs = rng.standard_normal((60, 3))
+    dense = factorize(A)
+    assert isinstance(dense, _DenseCholesky)
+    ref = spla.splu(A).solve(rhs)
+    assert np.abs(dense.solve(rhs) - ref).max() <= 1e-12 * np.abs(ref).max()  # both backward stable, Cond ~1e2
+    assert np.abs(dense.solve(rhs[:, 0]) - ref[:, 0]).max() <= 1e-12 * np.abs(ref).max()
+    tri = sp.diags([-np.ones(59), 2.5 * np.ones(60), -np.ones(59)], [-1, 0, 1], format="csc")
+    assert not isinstance(factorize(tri), _DenseCholesky)
+    v = np.ones(60)
+    with pytest.raises(SolverError, match="singular"):
+        factorize(sp.csc_matrix(np.outer(v, v)))  # rank 1, dense: the Cholesky fails, the LU refuses

@@ -41,6 +41,19 @@ def bdcouple_command() -> list[str]:
     return [found] if found else [sys.executable, "-m", "common.cli.main"]
 
 
+# One BLAS thread per process unless the user says otherwise: the interface's dense solves are a few
+# hundred rows (a second thread gains nothing and its spinning takes the core another process steps on)
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")
+
+
+def child_environment() -> dict:
+    """The environment of the processes the launcher starts (all on this host)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", SAME_HOST_ENV: "1"}
+    for name in BLAS_THREAD_VARIABLES:
+        env.setdefault(name, "1")
+    return env
+
+
 def new_run_id(scene: Scene) -> str:
     """A run id safe in a key expression: scene name, UTC time, random suffix."""
     safe = "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in scene.name)
@@ -132,7 +145,7 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
                 log_path = run_dir / "logs" / f"{role}.log"
                 with open(log_path, "wb") as fh:
                     proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                            env={**os.environ, "PYTHONUNBUFFERED": "1", SAME_HOST_ENV: "1"})
+                                            env=child_environment())
                 children.append(Child(role, proc, log_path))
                 log.debug("started %s: %s", role, " ".join(cmd))
             while True:
