@@ -20,8 +20,10 @@ default scene (paper-beam-reduced, interface-bound): 7.04 / 7.74 against
 8.08 / 8.28 ms.
 
 Each process places only its own threads, within the CPUs it is allowed
-(``os.sched_getaffinity``), so a process on another host or in a container
-with one CPU is left as it is (and says so in its log).
+(``os.sched_getaffinity``), so a process in a container with one CPU is left
+as it is (and says so in its log). The placement knows nothing of other
+runs: two coupled runs at once on one host would share the DEM's CPU, so
+such runs take ``transport.affinity = "none"``.
 """
 from __future__ import annotations
 
