@@ -60,8 +60,8 @@ SCENE_SETTINGS = {"validation-tension": COUPLED_SETTINGS, "paper-beam": PAPER_BE
 # Overrides of every run of a scene (the full CNEM's and the coupled runs' continuum). The validation
 # beam's 4 mm CNEM disperses the step's higher modes: full CNEM against the R = 0.4 mm full DEM 2.48 /
 # 1.69 / 1.40 / 1.04 % rel L2 at h_C = 4 / 3 / 2.5 / 2 mm (u_mean -0.10 / -0.67 / -0.66 / -0.51 %), the
-# paper's coupled setting 2.93 / 2.23 / 1.99 % at 4 / 3 / 2.5 mm; its CNEM at 2.5 mm (2 368 nodes, ~6 ms
-# a step) still steps beside the coupled DEM (~17 ms).
+# paper's coupled setting 2.93 / 2.23 / 1.99 % at 4 / 3 / 2.5 mm; its CNEM at 2.5 mm (2 368 nodes, ~7 ms
+# a step) still steps beside the coupled DEM (~14 ms) on the other core.
 SCENE_BASE = {"validation-tension": ["cnem.h=2.5mm"], "paper-beam": []}
 
 
