@@ -73,6 +73,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.optimize import linprog, minimize_scalar
@@ -622,13 +623,10 @@ class _DenseCholesky:
     """A dense Cholesky factor with the ``solve`` of scipy's SuperLU (1 or 2-D right-hand sides)."""
 
     def __init__(self, A: np.ndarray):
-        import scipy.linalg as sla
-
-        self._sla = sla
         self._c = sla.cho_factor(A, lower=True, check_finite=False)
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
-        return self._sla.cho_solve(self._c, rhs, check_finite=False)
+        return sla.cho_solve(self._c, rhs, check_finite=False)
 
 
 def factorize(A: sp.spmatrix):
@@ -638,8 +636,6 @@ def factorize(A: sp.spmatrix):
     LU. Raises SolverError when the LU finds A exactly singular."""
     n = A.shape[0]
     if n and A.nnz > DENSE_FILL * n * n:
-        import scipy.linalg as sla
-
         try:
             return _DenseCholesky(A.toarray())
         except (sla.LinAlgError, ValueError):  # not positive definite to working precision

@@ -102,7 +102,8 @@ def test_dense_factor_solves_as_the_sparse_lu():
     dense = factorize(A)
     assert isinstance(dense, _DenseCholesky)
     ref = spla.splu(A).solve(rhs)
-    assert np.abs(dense.solve(rhs) - ref).max() <= 1e-12 * np.abs(ref).max()  # both backward stable, Cond ~1e2
+    # both backward stable on a Cond(A) = 47 matrix: measured 5e-16 apart; 1e-12 leaves 2000x for BLAS builds
+    assert np.abs(dense.solve(rhs) - ref).max() <= 1e-12 * np.abs(ref).max()
     assert np.abs(dense.solve(rhs[:, 0]) - ref[:, 0]).max() <= 1e-12 * np.abs(ref).max()
     tri = sp.diags([-np.ones(59), 2.5 * np.ones(60), -np.ones(59)], [-1, 0, 1], format="csc")
     assert not isinstance(factorize(tri), _DenseCholesky)
