@@ -97,6 +97,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from common.errors import SolverError
+from common.progress import report
 from dem_solver.geometry import Solid, scale_surface_rows, surface_distance
 
 log = logging.getLogger(__name__)
@@ -719,11 +720,16 @@ def _compact(x: np.ndarray, rf: np.ndarray, lists: _Lists, s0: float, target: fl
         return run_fire(x, v, f, rf, lists_now["pairs"], lists_now["wp"], lists_now["ws"], lists.rows,
                         lists_now["x_build"], state, params, stats, max_steps, grow)
 
+    shown = [0]                            # per mille, never back (a disabled tqdm bar does not count)
+
     def show(value: float, text: str) -> None:
         value = int(value)
-        if value > bar.n:
-            bar.update(value - bar.n)          # tqdm throttles the redraws (mininterval)
+        if value > shown[0]:
+            if not bar.disable:
+                bar.update(value - bar.n)      # tqdm throttles the redraws (mininterval)
+            shown[0] = value
         bar.set_postfix_str(text, refresh=False)
+        report(f"packing {n} spheres", shown[0] / 1000.0)   # the launcher's view of a process's set-up
 
     def mean_overlap() -> float:
         return float(stats[1] / stats[0]) if stats[0] > 0 else 0.0

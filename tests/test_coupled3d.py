@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -156,14 +157,17 @@ def test_unstable_local_run_is_reported():
 
 @pytest.mark.integration
 def test_coupled_run_over_processes(tmp_path):
-    """(c) The same scene over the real processes: exit 0 and the three results files."""
+    """(c) The same scene over the real processes: exit 0 and the three results files. The DEM packs
+    cold (an empty cache): its set-up progress reaches the launcher, which says when the packing ended."""
     exe = Path(sys.executable).parent / "bdcouple"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "common.cli.main"]
     run = tmp_path / "run"
     sets = [a for o in OVERRIDES + ["time.duration=20us"] for a in ("--set", o)]
     out = subprocess.run(cmd + ["run", SCENE, *sets, "--run-dir", str(run), "--no-progress"], capture_output=True,
-                         text=True, timeout=180)
+                         text=True, timeout=180, env={**os.environ, "BDCOUPLE_CACHE": str(tmp_path / "cache")})
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert re.search(r"dem: packing \d+ spheres: done in [\d.]+ s", out.stderr), out.stderr[-3000:]
+    assert list((tmp_path / "cache").glob("packing-*.npz")), "the cold packing was not cached"
     for name in ("dem.h5", "cnem.h5", "interface.h5"):
         assert (run / name).exists(), name
     itf = read_results(run / "interface.h5")

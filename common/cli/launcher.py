@@ -105,6 +105,8 @@ class _Progress:
         self.bar = None
         self.label = label
         self.last_log = 0.0
+        self.stages: dict[str, float | None] = {}  # set-up stage -> when the launcher first heard of it (None: done)
+        self.setup_bars: dict = {}
 
     def update(self, n: int, total: int) -> None:
         if not self.enabled:
@@ -112,11 +114,39 @@ class _Progress:
         if self.bar is None:
             from tqdm import tqdm
 
+            for bar in self.setup_bars.values():   # the set-up is over (a stage's last report may be lost)
+                bar.close()
+            self.setup_bars.clear()
             self.bar = tqdm(total=total, desc=self.label, unit="step", dynamic_ncols=True,
                             mininterval=0.2 if sys.stderr.isatty() else 5.0, file=sys.stderr)
         self.bar.update(n - self.bar.n)
 
+    def setup(self, role: str, stage: str, fraction: float) -> None:
+        """A set-up stage of a process (a cold packing): its own bar until it ends or the steps begin."""
+        label = f"{role}: {stage}"
+        now = time.monotonic()
+        if label not in self.stages:
+            self.stages[label] = now
+            if self.enabled and self.bar is None:
+                from tqdm import tqdm
+
+                self.setup_bars[label] = tqdm(total=100, desc=label, unit="%", dynamic_ncols=True,
+                                              bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}",
+                                              mininterval=0.2 if sys.stderr.isatty() else 5.0, file=sys.stderr)
+        bar = self.setup_bars.get(label)
+        if bar is not None:
+            bar.update(int(100 * fraction) - bar.n)
+        if fraction >= 1.0 and self.stages[label] is not None:
+            if bar is not None:
+                bar.close()
+                del self.setup_bars[label]
+            log.info("%s: done in %.1f s", label, now - self.stages[label])
+            self.stages[label] = None
+
     def close(self) -> None:
+        for bar in self.setup_bars.values():
+            bar.close()
+        self.setup_bars.clear()
         if self.bar is not None:
             self.bar.close()
 
@@ -136,7 +166,10 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
     children: list[Child] = []
     bar = _Progress(progress, scene.name)
     failed: Child | None = None
-    with Transport(run_id, "launcher", connect=[endpoint], timeout=scene.transport.timeout) as tr:
+    # the launcher listens too: zenoh peers do not relay, and a connect-only peer can only be dialed through
+    # gossip if it listens, so this is how a solver's set-up progress (a cold packing) reaches it directly
+    with Transport(run_id, "launcher", listen=[local_endpoint(free_tcp_port())], connect=[endpoint],
+                   timeout=scene.transport.timeout) as tr:
         tr.subscribe(P.PROGRESS)
         try:
             for role in scene.roles:
@@ -151,7 +184,10 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
             while True:
                 msg = tr.poll(P.PROGRESS)
                 while msg is not None:
-                    bar.update(msg["n"], msg["n_steps"])
+                    if msg.get("kind") == "setup_progress":
+                        bar.setup(msg["role"], msg["stage"], msg["fraction"])
+                    else:
+                        bar.update(msg["n"], msg["n_steps"])
                     msg = tr.poll(P.PROGRESS)
                 codes = {c.role: c.proc.poll() for c in children}
                 bad = [c for c in children if codes[c.role] not in (None, 0)]

@@ -15,7 +15,8 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from common.errors import SolverError, TransportTimeout
+from common import progress
+from common.errors import SolverError, TransportError, TransportTimeout
 from common.numerics.timestep import choose_dt, n_steps_for
 from common.io.results import ResultFile
 from common.io.scene import Scene
@@ -26,6 +27,7 @@ from common.transport.session import Transport
 log = logging.getLogger(__name__)
 
 PROGRESS_PERIOD = 0.25  # s between progress messages
+SETUP_LOG_STEP = 0.1  # fraction of a set-up stage between its lines in the process's log
 HELLO_PERIOD = 0.5  # s between repeated hellos until the interface answers
 BLOWUP_FACTOR = 1e3  # energy above this times the reference energy is a blow-up
 
@@ -150,6 +152,27 @@ class Recorder:
         self.file.close({"status": status, **attrs})
 
 
+def _setup_listener(tr: Transport, role: str) -> progress.Listener:
+    """While the engine builds: each set-up stage to the launcher (throttled) and, every tenth, to the log."""
+    logged: dict[str, float] = {}
+
+    def publish(stage: str, fraction: float) -> None:
+        try:
+            tr.publish(P.PROGRESS, P.setup_progress(role, stage, fraction))
+        except TransportError as exc:  # progress is a courtesy: a set-up does not fail for it
+            log.debug("setup progress not sent: %s", exc)
+
+    throttled = progress.Throttle(publish, PROGRESS_PERIOD)
+
+    def listen(stage: str, fraction: float) -> None:
+        throttled(stage, fraction)
+        if stage not in logged or fraction >= min(1.0, logged[stage] + SETUP_LOG_STEP):
+            logged[stage] = fraction
+            log.info("%s: %s: %3.0f %%", role, stage, 100 * fraction)
+
+    return listen
+
+
 def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str, out_dir: Path, *,
                listen=(), connect=(), role: str | None = None) -> None:
     """Run one solver process to the end of the scene (coupled: with the interface; else alone).
@@ -164,7 +187,8 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
     with Transport(run_id, role, listen=listen, connect=connect, timeout=scene.transport.timeout) as tr:
         try:
             if callable(engine) and not hasattr(engine, "predict"):
-                engine = engine()
+                with progress.listening(_setup_listener(tr, role)):
+                    engine = engine()
                 if engine.role != role:
                     raise ValueError(f"the builder for role {role!r} made a {engine.role!r} engine")
             build_s = time.perf_counter() - t_wall

@@ -5,7 +5,8 @@ Key expressions are ``bdcouple/<run_id>/<topic>``:
 - ``alive/<role>``         liveliness token of each participant
 - ``to_interface/<role>``  solver -> interface: hello, step, error
 - ``to_solver/<role>``     interface -> solver: setup, corr, stop
-- ``progress``             the leading process -> launcher: step counter
+- ``progress``             the leading process -> launcher: step counter; any process -> launcher:
+                           a long set-up stage (``setup_progress``: a cold packing)
 
 This module builds and checks the messages; it does not send anything.
 """
@@ -72,6 +73,11 @@ def stop(status: str, reason: str = "") -> dict:
 
 def progress(role: str, n: int, n_steps: int, t: float) -> dict:
     return {"kind": "progress", "role": role, "n": int(n), "n_steps": int(n_steps), "t": float(t)}
+
+
+def setup_progress(role: str, stage: str, fraction: float) -> dict:
+    """A set-up stage of ``role`` (``packing 13845 spheres``) is ``fraction`` (0..1) done."""
+    return {"kind": "setup_progress", "role": role, "stage": str(stage), "fraction": float(fraction)}
 
 
 # ---------------------------------------------------------------- checks
