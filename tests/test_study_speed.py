@@ -40,6 +40,13 @@ def test_speed_table_ratios():
     table = format_speed_table(rows, "beam")
     assert "| coupled | 10 | 100 | 10.0 | 4.00x | 1.50 % |" in table
     assert "| full DEM | 10 | 100 | 40.0 | 1.00x | 0.00 % |" in table
+    # two timed passes: median wall and the within-pass ratios with their ranges
+    rows[0].walls, rows[0].speedups, rows[0].repeat_l2 = [40.0, 50.0], [1.0, 1.0], [0.0]
+    rows[1].walls, rows[1].speedups, rows[1].repeat_l2 = [10.0, 10.0], [4.0, 5.0], [0.0]
+    rows[0].wall_s = 45.0
+    table = format_speed_table(rows, "beam")
+    assert "| coupled | 10 | 100 | 10.0 (10.0-10.0) | 4.50x (4.00-5.00) | 1.50 % |" in table
+    assert "(every run reproduced exactly)" in table
 
 
 @pytest.mark.parametrize("scene_name", ["validation-tension", "paper-beam"])
@@ -66,9 +73,12 @@ def test_speed_accuracy_pass_over_real_processes(tmp_path):
     """Two runs of a coarse validation beam: full DEM (the reference) and the paper's coupled setting."""
     settings = [("full DEM", ["dem.mean_radius=2mm", "model=dem", "time.duration=40us"]),
                 ("coupled", ["dem.mean_radius=2mm", "model=coupled", "time.duration=40us"])]
-    rows = run_speed_accuracy(tmp_path / "sa", settings=settings)
+    rows = run_speed_accuracy(tmp_path / "sa", settings=settings, repeats=2)
     assert [r.model for r in rows] == ["dem", "coupled"]
     assert rows[0].rel_l2 == 0.0  # the reference against itself
+    # two passes, timed one after the other; the runs are deterministic: the second reproduces the first
+    assert all(len(r.walls) == 2 and r.wall_s == pytest.approx(np.median(r.walls)) for r in rows)
+    assert rows[0].speedups == [1.0, 1.0] and all(r.repeat_l2 == [0.0] for r in rows), [r.repeat_l2 for r in rows]
     assert 0 < rows[1].rel_l2 < 1  # a real, finite deviation
     assert rows[1].overhead is not None and 0 < rows[1].overhead < 1
     for name in ("table.md", "results.json", "speed_accuracy.png"):

@@ -104,6 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--scene", default=None, help="speed-accuracy, stability: the beam scene (default validation-tension)")
     st.add_argument("--radius", default=None, help="3D studies: DEM mean radius, e.g. 0.6mm")
     st.add_argument("--duration", default=None, help="speed-accuracy: simulated time of every run, e.g. 150us")
+    st.add_argument("--repeats", type=int, default=1,
+                    help="speed-accuracy: timed passes over all the runs, one after the other (median and range)")
     st.add_argument("--out", type=Path, default=None, help="study folder (default: studies/<what>-<time>)")
     st.add_argument("--progress", action="store_true", help="show each run's progress bar")
 
@@ -262,7 +264,7 @@ def _cmd_study(a) -> int:
 
         kw = {"radius": a.radius, "progress": a.progress, **({"scene_name": a.scene} if a.scene else {})}
         if a.what == "speed-accuracy":
-            ss.run_speed_accuracy(out, duration=a.duration, **kw)
+            ss.run_speed_accuracy(out, duration=a.duration, repeats=a.repeats, **kw)
         else:
             ss.run_stability(out, **kw)
     else:

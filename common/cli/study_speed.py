@@ -154,6 +154,14 @@ class SpeedRow:
     f0_err: float | None
     overhead: float | None
     split: dict = field(default_factory=dict)
+    walls: list = field(default_factory=list)      # s, one per timed pass (wall_s is their median)
+    speedups: list = field(default_factory=list)   # full-DEM wall / this wall, within each pass
+    # rel L2 of each later pass's free-end history against the first pass's (0: the run reproduced bit for bit)
+    repeat_l2: list = field(default_factory=list)
+
+    @property
+    def speedup(self) -> float | None:
+        return float(np.median(self.speedups)) if self.speedups else None
 
 
 def speed_accuracy_runs(radius: str | None, scene_name: str = SPEED_SCENE) -> list[tuple[str, list[str]]]:
@@ -169,8 +177,16 @@ def speed_accuracy_runs(radius: str | None, scene_name: str = SPEED_SCENE) -> li
 
 
 def run_speed_accuracy(out_dir: Path, scene_name: str = SPEED_SCENE, radius: str | None = None,
-                       duration: str | None = None, settings=None, progress: bool = False) -> list[SpeedRow]:
-    """Run the study; write results.json, table.md and speed_accuracy.png into ``out_dir``."""
+                       duration: str | None = None, settings=None, progress: bool = False,
+                       repeats: int = 1) -> list[SpeedRow]:
+    """Run the study; write results.json, table.md and speed_accuracy.png into ``out_dir``.
+
+    ``repeats`` timed passes over all the runs, one pass after the other (interleaved, so that a drift of
+    the machine's speed reaches every setting alike): the wall is the median of the passes, the speed-up
+    the median of the ratios within each pass, both with their range; the errors are the first pass's,
+    and every later pass's history is compared with it (a deterministic run reproduces it exactly)."""
+    if repeats < 1:
+        raise BdcoupleError(f"repeats must be at least 1, not {repeats}")
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = settings if settings is not None else speed_accuracy_runs(radius, scene_name)
     if duration:
@@ -183,33 +199,43 @@ def run_speed_accuracy(out_dir: Path, scene_name: str = SPEED_SCENE, radius: str
         code, d = _launch(warm, out_dir / "warmup" / f"run{i}", False)
         if code:
             raise BdcoupleError(f"warm-up run of '{label}' failed ({d}): {_outcome(code, d)[1]}")
+    passes: list[list[tuple[float, Path]]] = []   # [pass][run] -> (wall, run folder)
+    for rep in range(repeats):
+        done = []
+        for i, (label, scene, ov) in enumerate(scenes):
+            log.info("speed-accuracy: %s%s", label, f" (pass {rep + 1} of {repeats})" if repeats > 1 else "")
+            t0 = time.perf_counter()
+            code, d = _launch(scene, out_dir / (f"run{i}" if repeats == 1 else f"run{i}-pass{rep + 1}"), progress)
+            wall = time.perf_counter() - t0
+            if code:
+                raise BdcoupleError(f"run '{label}' failed ({d}): {_outcome(code, d)[1]}")
+            done.append((wall, d))
+        passes.append(done)
+    ref = next(i for i, (_, sc, _) in enumerate(scenes) if sc.model == "dem")
     rows: list[SpeedRow] = []
-    dirs = []
     for i, (label, scene, ov) in enumerate(scenes):
-        log.info("speed-accuracy: %s", label)
-        t0 = time.perf_counter()
-        code, d = _launch(scene, out_dir / f"run{i}", progress)
-        wall = time.perf_counter() - t0
-        if code:
-            raise BdcoupleError(f"run '{label}' failed ({d}): {_outcome(code, d)[1]}")
-        s = _summary(d)
+        walls = [p[i][0] for p in passes]
+        # the time split of the pass nearest the median wall (a representative step)
+        k = int(np.argmin(np.abs(np.asarray(walls) - np.median(walls))))
+        s = _summary(passes[k][i][1])
         ts = s.get("time_split") or {}
-        loop = max((v["loop_s"] for k, v in ts.items() if isinstance(v, dict) and "loop_s" in v), default=None)
-        run = read_run(d)
+        loop = max((v["loop_s"] for v in ts.values() if isinstance(v, dict) and "loop_s" in v), default=None)
+        run = read_run(passes[0][i][1])
         x_dem = run["dem"].get("fields/x") if "dem" in run.get("roles", []) else None
         n_part = None if x_dem is None else int(np.shape(x_dem)[0])
-        rows.append(SpeedRow(label, scene.model, ov, wall, loop, int(s["steps"]),
-                             int(n_part) if n_part is not None else None, None,
-                             _rel(s.get("u_mean"), s.get("theory_u_mean")), _rel(s.get("f0"), s.get("theory_f0")),
+        s0 = _summary(passes[0][i][1]) if k else s
+        rows.append(SpeedRow(label, scene.model, ov, float(np.median(walls)), loop, int(s0["steps"]), n_part, None,
+                             _rel(s0.get("u_mean"), s0.get("theory_u_mean")), _rel(s0.get("f0"), s0.get("theory_f0")),
                              ts.get("coupling_overhead_fraction"),
-                             {k: v for k, v in ts.items() if isinstance(v, dict)}))
-        dirs.append(d)
-    ref = next(i for i, r in enumerate(rows) if r.model == "dem")
-    t_ref, y_ref = free_end_history(dirs[ref])
-    for r, d in zip(rows, dirs):
-        t, y = free_end_history(d)
+                             {key: v for key, v in ts.items() if isinstance(v, dict)}, walls,
+                             [p[ref][0] / p[i][0] for p in passes]))
+    t_ref, y_ref = free_end_history(passes[0][ref][1])
+    for i, r in enumerate(rows):
+        t, y = free_end_history(passes[0][i][1])
         r.rel_l2 = history_rel_l2(t, y, t_ref, y_ref)
-    (out_dir / "results.json").write_text(json.dumps([asdict(r) for r in rows], indent=2))
+        for p in passes[1:]:
+            r.repeat_l2.append(history_rel_l2(*free_end_history(p[i][1]), t, y))
+    (out_dir / "results.json").write_text(json.dumps([{**asdict(r), "speedup": r.speedup} for r in rows], indent=2))
     (out_dir / "table.md").write_text(format_speed_table(rows, scene_name))
     plot_speed_accuracy(rows, out_dir / "speed_accuracy.png", scene_name)
     return rows
@@ -234,11 +260,22 @@ def format_speed_table(rows: list[SpeedRow], scene_name: str) -> str:
              "| run | particles | steps | wall (s) | speed-up | rel L2 vs full DEM | u_mean vs theory | f0 vs theory "
              "| overhead | Pareto |",
              "|---|---|---|---|---|---|---|---|---|---|"]
+    n_pass = max(len(r.walls) for r in rows)
     for i, r in enumerate(rows):
         ovh = "–" if r.overhead is None else f"{100 * r.overhead:.1f} %"
-        lines.append(f"| {r.label} | {r.particles if r.particles is not None else '–'} | {r.steps} | {r.wall_s:.1f} | "
-                     f"{ref.wall_s / r.wall_s:.2f}x | {100 * r.rel_l2:.2f} % | {_pct(r.u_mean_err)} | "
+        wall, speedup = f"{r.wall_s:.1f}", f"{ref.wall_s / r.wall_s:.2f}x"
+        if len(r.walls) > 1:  # the range over the passes
+            wall += f" ({min(r.walls):.1f}-{max(r.walls):.1f})"
+            speedup = f"{r.speedup:.2f}x ({min(r.speedups):.2f}-{max(r.speedups):.2f})"
+        lines.append(f"| {r.label} | {r.particles if r.particles is not None else '–'} | {r.steps} | {wall} | "
+                     f"{speedup} | {100 * r.rel_l2:.2f} % | {_pct(r.u_mean_err)} | "
                      f"{_pct(r.f0_err)} | {ovh} | {'yes' if i in front else ''} |")
+    if n_pass > 1:
+        worst = max((x for r in rows for x in r.repeat_l2), default=0.0)
+        lines += ["", f"{n_pass} timed passes, one after the other: wall = the median (range), speed-up = the median "
+                      f"(range) of the full-DEM wall over the run's within each pass. The later passes' free-end "
+                      f"histories lie at most {100 * worst:.2g} % (rel L2) from the first pass's"
+                      + (" (every run reproduced exactly)." if worst == 0 else ".")]
     lines += ["", "Time split per process (ms per step; share of the step loop):", ""]
     for r in rows:
         parts = []
@@ -266,6 +303,9 @@ def plot_speed_accuracy(rows: list[SpeedRow], path: Path, scene_name: str) -> Pa
         ax.scatter([xi], [yi], color=colours.get(r.model, "k"), s=40, zorder=3,
                    label=f"{k}: {r.label} ({xi:.1f} s, {100 * r.rel_l2:.2f} %)")
         ax.annotate(str(k), (xi, yi), textcoords="offset points", xytext=(5, 5 if k % 2 else -11), fontsize=8)
+        if len(r.walls) > 1:  # the walls' range over the timed passes
+            ax.errorbar([xi], [yi], xerr=[[xi - min(r.walls)], [max(r.walls) - xi]], color=colours.get(r.model, "k"),
+                        lw=1, capsize=3, zorder=2)
     front = pareto_front(x, y)
     ax.step([x[i] for i in front], [y[i] for i in front], where="post", color="k", lw=1, ls="--",
             label="Pareto front")
@@ -368,7 +408,7 @@ def run_stability(out_dir: Path, scene_name: str = STABILITY_SCENE, radius: str 
                              out_dir / "hB-too-fine", progress))
     # above the CNEM cutoff (1D packet, k h_C = 4 > pi)
     rows.append(_cutoff_row(out_dir / "cutoff", progress))
-    (out_dir / "results.json").write_text(json.dumps([asdict(r) for r in rows], indent=2))
+    (out_dir / "results.json").write_text(json.dumps([{**asdict(r), "speedup": r.speedup} for r in rows], indent=2))
     (out_dir / "table.md").write_text(format_stability_table(rows, scene_name, crit))
     return rows
 
