@@ -255,3 +255,19 @@ def test_blocked_faces_limit_the_cavity():
     assert np.allclose(ref[0, nodes], phi, atol=1e-14)
     with pytest.raises(SolverError, match="not a face"):
         Triangulation(x, constraint_faces=[[0, 1, 124]])
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_unique_rows_is_np_unique_of_rows(k):
+    """The packed-key unique of the triangulation's faces and edges gives np.unique(axis=0)'s rows,
+    inverse and counts exactly (many duplicates), and falls back to it where a key would overflow."""
+    from common.numerics.nn3d import unique_rows
+
+    rng = np.random.default_rng(k)
+    for a in (rng.integers(0, 9, size=(500, k)), rng.integers(0, 2**40, size=(50, k)) if k == 3 else
+              rng.integers(0, 5, size=(0, k)), -rng.integers(0, 4, size=(40, k))):
+        want = np.unique(a, axis=0, return_inverse=True, return_counts=True)
+        got = unique_rows(a, return_inverse=True, return_counts=True)
+        assert np.array_equal(got[0], want[0]) and got[0].dtype == a.dtype
+        assert np.array_equal(np.ravel(got[1]), np.ravel(want[1])) and np.array_equal(got[2], want[2])
+        assert np.array_equal(unique_rows(a), np.unique(a, axis=0))

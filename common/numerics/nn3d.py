@@ -151,6 +151,35 @@ def jitter_nodes(x: np.ndarray, h: float, rng: np.random.Generator, scale: float
 
 # ---------------------------------------------------------------------- triangulation
 _FACE_LOCAL = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])  # face k = vertices other than k
+
+
+def unique_rows(a: np.ndarray, return_inverse: bool = False, return_counts: bool = False):
+    """``np.unique(a, axis=0, ...)`` for (m, k) non-negative integer rows, k <= 3, via one int64 key a row.
+
+    The same result (rows in lexicographic order, inverse, counts), as a 1D integer sort instead of
+    np.unique's sort of rows as structured records: on the 372 000 faces of 14 000 random points'
+    Delaunay tetrahedra 0.06 s against 1.36 s (the Triangulation of those points 5.4 -> 2.0 s).
+    Rows whose key would not fit in 63 bits go to np.unique.
+    """
+    a = np.asarray(a)
+    m, k = a.shape
+    base = int(a.max()) + 1 if a.size else 1
+    if k > 3 or a.size and a.min() < 0 or base ** k >= 2**63:
+        return np.unique(a, axis=0, return_inverse=return_inverse, return_counts=return_counts)
+    key = np.zeros(m, dtype=np.int64)
+    for j in range(k):
+        key = key * base + a[:, j].astype(np.int64)
+    out = np.unique(key, return_inverse=return_inverse, return_counts=return_counts)
+    uk = out[0] if isinstance(out, tuple) else out
+    rows = np.empty((len(uk), k), dtype=a.dtype)
+    for j in range(k - 1, -1, -1):
+        uk, rows[:, j] = np.divmod(uk, base)
+    if not isinstance(out, tuple):
+        return rows
+    rest = list(out[1:])
+    if return_inverse:
+        rest[0] = rest[0].reshape(-1)
+    return (rows, *rest)
 # face k of a positively oriented tetrahedron, counter-clockwise seen from outside
 _FACE_OUT = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
@@ -222,7 +251,7 @@ class Triangulation:
         vol = np.abs(vol6) / 6.0
 
         edges = np.concatenate([tets[:, [i, j]] for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))])
-        edges = np.unique(np.sort(edges, axis=1), axis=0)
+        edges = unique_rows(np.sort(edges, axis=1))
         h = float(np.median(np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)))
         bad = vol <= min_volume * h**3
         if bad.any():
@@ -259,7 +288,7 @@ class Triangulation:
     # -- construction helpers
     def _neighbours(self, tets: np.ndarray, n: int) -> np.ndarray:
         f = np.sort(tets[:, _FACE_LOCAL], axis=2).reshape(-1, 3)
-        _, inv, cnt = np.unique(f, axis=0, return_inverse=True, return_counts=True)
+        _, inv, cnt = unique_rows(f, return_inverse=True, return_counts=True)
         inv = inv.ravel()
         if cnt.max() > 2:
             raise SolverError("non-manifold tetrahedralisation: a face is shared by more than 2 tetrahedra")
@@ -313,7 +342,7 @@ class Triangulation:
         # edge adjacency: neighbour across the edge opposite local vertex j
         e = np.stack([faces[:, [1, 2]], faces[:, [2, 0]], faces[:, [0, 1]]], axis=1).reshape(-1, 2)
         es = np.sort(e, axis=1)
-        _, inv, cnt = np.unique(es, axis=0, return_inverse=True, return_counts=True)
+        _, inv, cnt = unique_rows(es, return_inverse=True, return_counts=True)
         inv = inv.ravel()
         if np.any(cnt != 2):
             raise SolverError("the hull surface is not closed (an edge is not shared by exactly 2 hull faces)")
@@ -480,7 +509,7 @@ def _peel_flat_boundary(tets: np.ndarray, flat: np.ndarray) -> np.ndarray:
     for _ in range(64):
         idx = np.nonzero(keep)[0]
         f = np.sort(tets[idx][:, _FACE_LOCAL], axis=2).reshape(-1, 3)
-        _, inv, cnt = np.unique(f, axis=0, return_inverse=True, return_counts=True)
+        _, inv, cnt = unique_rows(f, return_inverse=True, return_counts=True)
         on_bnd = (cnt[inv.ravel()] == 1).reshape(-1, 4).any(axis=1)
         drop = idx[on_bnd & flat[idx]]
         if not drop.size:
