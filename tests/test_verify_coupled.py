@@ -9,7 +9,8 @@ on 2 cores; 0.7 mm about 4x that). The coupled runs pack the DEM from BDCOUPLE_V
 against beam theory, the relative L2 distance of each free-end history from the own full-DEM one
 (raw, and with the DEM's time axis scaled to the model's f0), of the coupled one from the full
 CNEM, wall time per run; paper Table 7 alongside. With BDCOUPLE_VERIFY_OUT=DIR the table
-(table.md), results.json and histories.png are written there.
+(table.md), results.json, histories.png and the histories themselves (histories.npz) are written
+there. BDCOUPLE_VERIFY_HB sets the coupled runs' mediator spacing (default the scenes' 5 mm).
 
 The CNEM of the coupled and full-CNEM runs has h_C = BDCOUPLE_VERIFY_HC (default 3 mm, where the
 full CNEM is within 0.2 % of Timoshenko's beam in bending; the scenes' 4 mm is 3.4 % stiff).
@@ -52,6 +53,8 @@ LEAD_RADII = float(os.environ.get("BDCOUPLE_VERIFY_LEAD", "3"))   # regions.dem_
 # the coupled and full-CNEM runs' node spacing: the scenes' 4 mm CNEM is 3.4 % too stiff in bending
 # against Timoshenko's beam, 3 mm is 0.2 % (bdcouple verify cnem), so that the table shows the coupling
 HC = os.environ.get("BDCOUPLE_VERIFY_HC", "3mm")
+# the coupled runs' mediator spacing: the scenes' coarse 5 mm (paper Fig. 41) unless set (e.g. to h_C)
+HB = os.environ.get("BDCOUPLE_VERIFY_HB", "5mm")
 BEAMS = {"validation-tension": 3.0, "validation-bending": 2.0, "validation-torsion": 3.0,
          "validation-initial-velocity": 3.0}                     # periods of f0 simulated
 MODELS = ("coupled", "dem", "cnem")
@@ -79,7 +82,7 @@ def rel_l2_aligned(t, y, f0, t_ref, y_ref, f0_ref) -> float:
 def measure(name: str, model: str, radius: str, periods: float, extra: tuple = ()) -> dict:
     base = load_scene(name, [f"dem.mean_radius={radius}"])
     th = scene_theory(base)
-    lead = [f"regions.dem_lead={LEAD_RADII * base.dem.mean_radius}"] if model == "coupled" else []
+    lead = [f"regions.dem_lead={LEAD_RADII * base.dem.mean_radius}", f"coupling.h_B={HB}"] if model == "coupled" else []
     scene = load_scene(name, [f"model={model}", f"dem.mean_radius={radius}", f"time.duration={periods / th['f0']}",
                               f"cnem.h={HC}"] + lead + list(extra))
     tic = time.perf_counter()
@@ -110,7 +113,7 @@ def _err(v, ref):
 
 def table(rows: list[dict]) -> str:
     lines = [f"Validation beams (paper Fig. 41, Table 7), DEM mean radius {rows[0]['radius'] * 1e3:.3g} mm, "
-             f"CNEM h_C = {HC}, L_B = 10 mm, h_B = 5 mm, l = h_B, cubic weights, eps = 0.05; coupled DEM packed from "
+             f"CNEM h_C = {HC}, L_B = 10 mm, h_B = {HB}, l = h_B, cubic weights, eps = 0.05; coupled DEM packed from "
              f"{LEAD_RADII:g} mean radii before the zone (regions.dem_lead).", "",
              "| beam | model | dofs | mean | theory | error | paper | f0 (Hz) | theory | error | paper "
              "| rel L2 vs own full DEM | same, f0-aligned | rel L2 vs full CNEM | wall (s) |",
@@ -239,6 +242,9 @@ def test_validation_table_written():
         (out / "table.md").write_text(text)
         (out / "results.json").write_text(json.dumps([{k: v for k, v in r.items() if k not in ("t", "y")}
                                                        for r in rows], indent=1))
+        # the free-end histories, to compare another setting's runs with these without running them again
+        np.savez_compressed(out / "histories.npz", **{f"{r['scene']}/{r['model']}/{key}": r[key]
+                                                     for r in rows for key in ("t", "y")})
         plot(rows, out / "histories.png")
         assert (out / "histories.png").stat().st_size > 10_000
     assert text.count("| coupled |") == len(ROWS)
