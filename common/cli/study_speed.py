@@ -408,7 +408,7 @@ def run_stability(out_dir: Path, scene_name: str = STABILITY_SCENE, radius: str 
                              out_dir / "hB-too-fine", progress))
     # above the CNEM cutoff (1D packet, k h_C = 4 > pi)
     rows.append(_cutoff_row(out_dir / "cutoff", progress))
-    (out_dir / "results.json").write_text(json.dumps([{**asdict(r), "speedup": r.speedup} for r in rows], indent=2))
+    (out_dir / "results.json").write_text(json.dumps([asdict(r) for r in rows], indent=2))
     (out_dir / "table.md").write_text(format_stability_table(rows, scene_name, crit))
     return rows
 

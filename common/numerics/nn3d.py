@@ -151,6 +151,8 @@ def jitter_nodes(x: np.ndarray, h: float, rng: np.random.Generator, scale: float
 
 # ---------------------------------------------------------------------- triangulation
 _FACE_LOCAL = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])  # face k = vertices other than k
+# face k of a positively oriented tetrahedron, counter-clockwise seen from outside
+_FACE_OUT = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
 def unique_rows(a: np.ndarray, return_inverse: bool = False, return_counts: bool = False):
@@ -180,8 +182,6 @@ def unique_rows(a: np.ndarray, return_inverse: bool = False, return_counts: bool
     if return_inverse:
         rest[0] = rest[0].reshape(-1)
     return (rows, *rest)
-# face k of a positively oriented tetrahedron, counter-clockwise seen from outside
-_FACE_OUT = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
 class Triangulation:
