@@ -19,9 +19,12 @@ Why the issue's goal (coupled history within 2 % of the own full DEM) is not ass
 beam is 80 % continuum, and one full DEM's f0 differs from the continuum's by ~1 % at R = 1 mm
 (packing to packing: tension f0 -0.8 to -2.3 % over seeds 0-3), which accumulates phase over the
 three periods compared; test_coupled_within_the_full_dem_seed_scatter compares the coupled
-distance with that of other packings' full DEMs instead. h_B (2.5-5 mm) and l
-(0.5-2 h_B) change the coupled tension rel L2 by <= 0.02 %; the DEM lead is the one setting that
-moved it (tension, 1 mm: mean error +2.1 % -> +0.7 %, rel L2 to the full CNEM 2.6 % -> 2.1 %).
+distance with that of other packings' full DEMs instead. At R = 1 mm, h_C = 3 mm, h_B (2.5-5 mm)
+and l (0.5-2 h_B) changed the coupled tension rel L2 by <= 0.02 %, and the DEM lead moved it
+(tension: mean error +2.1 % -> +0.7 %, rel L2 to the full CNEM 2.6 % -> 2.1 %). At R = 0.6 mm,
+h_C = 2.5 mm the mediator matters: h_B = h_C = 2.5 mm (BDCOUPLE_VERIFY_HB) against the scenes'
+5 mm takes the coupled means from +0.53 to +0.19 % (tension) and +2.33 to +1.45 % (torsion),
+bending -0.40 to -0.15 % (Timoshenko); the 5 mm mediator (57 nodes) ties the models too loosely.
 Asserted: constraint residual < 1e-8 m/s, and the coupling adds at most 1 % (means) and 0.5 %
 (f0) to the larger error of its two models against theory. The 2 % rel-L2 goal and the theory
 goals (means 2 %, f0 1 %) are xfail tests, reported in the table.
@@ -250,9 +253,9 @@ def test_validation_table_written():
     assert text.count("| coupled |") == len(ROWS)
 
 
-@pytest.mark.xfail(reason="the full DEM's own f0 differs from the continuum's by ~1 % (R = 1 mm), which accumulates "
-                          "phase over the periods compared: see the module doc and the f0-aligned column",
-                   strict=False)
+@pytest.mark.xfail(reason="the full DEM's own f0 differs from the continuum's by ~1 % (R = 1 mm; -0.95 to +0.46 % "
+                          "at 0.6 mm), which accumulates phase over the periods compared: see the module doc and "
+                          "the f0-aligned column", strict=False)
 def test_rel_l2_goal_against_own_full_dem():
     """The issue's goal: coupled free-end history within 2 % (rel L2) of the own full-DEM one."""
     if not ROWS:
@@ -261,8 +264,9 @@ def test_rel_l2_goal_against_own_full_dem():
     assert worst <= 0.02, worst
 
 
-@pytest.mark.xfail(reason="the coupled torsion beam's mean is +2.61 % at R = 1 mm, h_C = 3 mm (its full DEM "
-                          "+4.30 %), though every f0 is within 0.5 %; see the README", strict=False)
+@pytest.mark.xfail(reason="with the scenes' 5 mm mediator the coupled torsion mean is +2.61 % at R = 1 mm, h_C = "
+                          "3 mm and +2.33 % at 0.6 mm, 2.5 mm (every f0 within 0.5 %); with BDCOUPLE_VERIFY_HB=2.5mm "
+                          "at 0.6 mm all four beams meet the goals (torsion +1.45 %); see the README", strict=False)
 def test_theory_goals_coupled():
     """The issue's goals: coupled means within 2 % and f0 within 1 % of theory (Timoshenko's beam for
     bending: Euler-Bernoulli's is 2 % off for a 3D cylinder of L/D = 5)."""
