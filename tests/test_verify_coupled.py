@@ -24,7 +24,7 @@ and l (0.5-2 h_B) changed the coupled tension rel L2 by <= 0.02 %, and the DEM l
 (tension: mean error +2.1 % -> +0.7 %, rel L2 to the full CNEM 2.6 % -> 2.1 %). At R = 0.6 mm,
 h_C = 2.5 mm the mediator matters: h_B = h_C = 2.5 mm (BDCOUPLE_VERIFY_HB) against the scenes'
 5 mm takes the coupled means from +0.53 to +0.19 % (tension) and +2.33 to +1.45 % (torsion),
-bending -0.40 to -0.15 % (Timoshenko); the 5 mm mediator (57 nodes) ties the models too loosely.
+bending -0.42 to -0.15 % (Timoshenko); the 5 mm mediator (57 nodes) ties the models too loosely.
 Asserted: constraint residual < 1e-8 m/s, and the coupling adds at most 1 % (means) and 0.5 %
 (f0) to the larger error of its two models against theory. The 2 % rel-L2 goal and the theory
 goals (means 2 %, f0 1 %) are xfail tests, reported in the table.
@@ -85,9 +85,9 @@ def rel_l2_aligned(t, y, f0, t_ref, y_ref, f0_ref) -> float:
 def measure(name: str, model: str, radius: str, periods: float, extra: tuple = ()) -> dict:
     base = load_scene(name, [f"dem.mean_radius={radius}"])
     th = scene_theory(base)
-    lead = [f"regions.dem_lead={LEAD_RADII * base.dem.mean_radius}", f"coupling.h_B={HB}"] if model == "coupled" else []
+    coupled = [f"regions.dem_lead={LEAD_RADII * base.dem.mean_radius}", f"coupling.h_B={HB}"] if model == "coupled" else []
     scene = load_scene(name, [f"model={model}", f"dem.mean_radius={radius}", f"time.duration={periods / th['f0']}",
-                              f"cnem.h={HC}"] + lead + list(extra))
+                              f"cnem.h={HC}"] + coupled + list(extra))
     tic = time.perf_counter()
     engines = build_engines(scene)
     build = time.perf_counter() - tic
