@@ -45,6 +45,7 @@ import numpy as np
 import pytest
 
 from common.io.scene import load_scene
+from common.io.units import parse_quantity
 from common.numerics.beam_theory import response_along_load, response_metrics, scene_theory
 from common.numerics.timestep import choose_dt
 from interface_server.local import build_engines, run_local
@@ -66,6 +67,9 @@ PAPER = {"validation-tension": {"dem": (4.44e-6, 14235), "cnem": (4.49e-6, 14262
          "validation-bending": {"dem": (5.86e-4, 1594), "cnem": (6.27e-4, 1557), "coupled": (6.13e-4, 1595)},
          "validation-torsion": {"dem": (2.34e-3, 9252), "cnem": (None, None), "coupled": (2.32e-3, 9106)}}
 SAMPLES_PER_PERIOD = 200      # recorded free-end samples per period of f0 (a CNEM sample costs ~7 steps)
+# a beam's three runs: 30 min down to R = 0.6 mm (the bending beam's ~20 min there); the DEM's cost grows
+# as R^-4 (particles R^-3, time step R), so a finer radius gets that much longer
+BEAM_TIMEOUT_S = 1800.0 * max(1.0, (0.6e-3 / parse_quantity(RADIUS, "length")) ** 4)
 
 
 def rel_l2(t: np.ndarray, y: np.ndarray, t_ref: np.ndarray, y_ref: np.ndarray) -> float:
@@ -168,7 +172,7 @@ def plot(rows: list[dict], path: Path) -> None:
 ROWS: dict[str, list[dict]] = {}
 
 
-@pytest.mark.timeout(1800)
+@pytest.mark.timeout(BEAM_TIMEOUT_S)
 @pytest.mark.parametrize("name", list(BEAMS))
 def test_validation_beam_coupled(name):
     got = {m: measure(name, m, RADIUS, BEAMS[name]) for m in MODELS}
