@@ -58,7 +58,7 @@ def test_scene_auto_values():
     assert s.coupling.junction_length == s.coupling.h_B
     assert s.bridge == pytest.approx((80e-3, 90e-3))
     given = load_scene("validation-tension", ["model=coupled"])
-    assert given.coupling.auto == ("l",) and given.coupling.h_B == 5e-3
+    assert given.coupling.auto == ("l",) and given.coupling.h_B == 4e-3      # the scenes' coarse h_B = h_C
     # the resolved text keeps "auto": every process resolves it the same way
     assert 'h_B = "auto"' in s.text
 
@@ -133,8 +133,15 @@ def test_dem_lead_extends_the_dem_only():
     assert load_scene("validation-tension", ["model=dem", "regions.dem_lead=3mm"]).dem_extent == (0.0, 0.1)
     with pytest.raises(SceneError, match=r"regions\.dem_lead.*below dem_start"):
         load_scene("validation-tension", ["model=coupled", "regions.dem_lead=80mm"])
-    values, lines, warns = explain_rules(load_scene("validation-tension", ["model=coupled"]))
+    values, lines, warns = explain_rules(load_scene("validation-tension", ["model=coupled", "regions.dem_lead=0"]))
     assert values["dem_lead"] == pytest.approx(3e-3) and any("dem_lead" in w for w in warns)
+    # "auto" (the validation scenes' own value): three mean radii of the run, no warning
+    for radius, lead in (("1mm", 3e-3), ("0.4mm", 1.2e-3)):
+        s = load_scene("validation-tension", ["model=coupled", f"dem.mean_radius={radius}"])
+        assert s.regions.dem_lead == pytest.approx(lead) and s.dem_extent == pytest.approx((80e-3 - lead, 0.1))
+        assert not any("dem_lead" in w for w in explain_rules(s)[2])
+    with pytest.raises(SceneError, match=r"regions\.dem_lead.*\"auto\""):
+        load_scene("validation-tension", ["regions.dem_lead=3R"])
 
 
 def test_detached_particles_found():

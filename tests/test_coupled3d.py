@@ -33,7 +33,8 @@ from interface_server.local import run_local
 SCENE = "validation-tension"
 OVERRIDES = ["model=coupled", "geometry.diameter=20mm", "geometry.length=100mm", "dem.mean_radius=2mm",
              "cnem.h=5mm", "regions.dem_start=80mm", "coupling.L_B=10mm", "coupling.h_B=5mm",
-             "coupling.weight=cubic", "coupling.eps=0.05", "coupling.l=auto"]
+             "coupling.weight=cubic", "coupling.eps=0.05", "coupling.l=auto",
+             "regions.dem_lead=0"]
 VELOCITY = ["load.kind=velocity", "load.magnitude=1 m/s", "bc.clamped=[]"]
 
 

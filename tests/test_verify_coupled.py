@@ -1,7 +1,7 @@
 """Coupled verification runs (`bdcouple verify coupled`): the validation table of paper Table 7.
 
 The four validation beams (paper Fig. 41: L = 100 mm, D = 20 mm, DEM on the last 20 mm, L_B =
-10 mm, cubic weights, eps = 0.05, coarse mediator h_B = 5 mm, l = h_B) run coupled, full DEM and
+10 mm, cubic weights, eps = 0.05, coarse mediator h_B = h_C, l = h_B) run coupled, full DEM and
 full CNEM in process (the engines and coupler of the processes, :func:`interface_server.local.run_local`)
 at one DEM mean radius (env BDCOUPLE_VERIFY_RADIUS, default 1 mm: the twelve runs take ~6-10 min
 on 2 cores; 0.7 mm about 4x that). The coupled runs pack the DEM from BDCOUPLE_VERIFY_LEAD
@@ -10,7 +10,8 @@ against beam theory, the relative L2 distance of each free-end history from the 
 (raw, and with the DEM's time axis scaled to the model's f0), of the coupled one from the full
 CNEM, wall time per run; paper Table 7 alongside. With BDCOUPLE_VERIFY_OUT=DIR the table
 (table.md), results.json, histories.png and the histories themselves (histories.npz) are written
-there. BDCOUPLE_VERIFY_HB sets the coupled runs' mediator spacing (default the scenes' 5 mm).
+there. BDCOUPLE_VERIFY_HB sets the coupled runs' mediator spacing (default h_C, the coarse mediator of
+the scenes; the paper's own 5 mm, coarser than its CNEM, with BDCOUPLE_VERIFY_HB=5mm).
 
 The CNEM of the coupled and full-CNEM runs has h_C = BDCOUPLE_VERIFY_HC (default 3 mm, where the
 full CNEM is within 0.2 % of Timoshenko's beam in bending; the scenes' 4 mm is 3.4 % stiff).
@@ -22,7 +23,7 @@ three periods compared; test_coupled_within_the_full_dem_seed_scatter compares t
 distance with that of other packings' full DEMs instead. At R = 1 mm, h_C = 3 mm, h_B (2.5-5 mm)
 and l (0.5-2 h_B) changed the coupled tension rel L2 by <= 0.02 %, and the DEM lead moved it
 (tension: mean error +2.1 % -> +0.7 %, rel L2 to the full CNEM 2.6 % -> 2.1 %). At R = 0.6 mm,
-h_C = 2.5 mm the mediator matters: h_B = h_C = 2.5 mm (BDCOUPLE_VERIFY_HB) against the scenes'
+h_C = 2.5 mm the mediator matters: h_B = h_C = 2.5 mm (now the default) against the paper's
 5 mm takes the coupled means from +0.53 to +0.19 % (tension) and +2.33 to +1.45 % (torsion),
 bending -0.42 to -0.15 % (Timoshenko); the 5 mm mediator (57 nodes) ties the models too loosely.
 Asserted: constraint residual < 1e-8 m/s, and the coupling adds at most 1 % (means) and 0.5 %
@@ -57,8 +58,8 @@ LEAD_RADII = float(os.environ.get("BDCOUPLE_VERIFY_LEAD", "3"))   # regions.dem_
 # the coupled and full-CNEM runs' node spacing: the scenes' 4 mm CNEM is 3.4 % too stiff in bending
 # against Timoshenko's beam, 3 mm is 0.2 % (bdcouple verify cnem), so that the table shows the coupling
 HC = os.environ.get("BDCOUPLE_VERIFY_HC", "3mm")
-# the coupled runs' mediator spacing: the scenes' coarse 5 mm (paper Fig. 41) unless set (e.g. to h_C)
-HB = os.environ.get("BDCOUPLE_VERIFY_HB", "5mm")
+# the coupled runs' mediator spacing: coarse, h_B = h_C (as the scenes), unless set (the paper's 5 mm)
+HB = os.environ.get("BDCOUPLE_VERIFY_HB") or HC
 BEAMS = {"validation-tension": 3.0, "validation-bending": 2.0, "validation-torsion": 3.0,
          "validation-initial-velocity": 3.0}                     # periods of f0 simulated
 MODELS = ("coupled", "dem", "cnem")
@@ -268,8 +269,8 @@ def test_rel_l2_goal_against_own_full_dem():
     assert worst <= 0.02, worst
 
 
-@pytest.mark.xfail(reason="with the scenes' 5 mm mediator the coupled torsion mean is +2.61 % at R = 1 mm, h_C = "
-                          "3 mm and +2.33 % at 0.6 mm, 2.5 mm (every f0 within 0.5 %); with BDCOUPLE_VERIFY_HB=2.5mm "
+@pytest.mark.xfail(reason="with the paper's 5 mm mediator the coupled torsion mean is +2.61 % at R = 1 mm, h_C = "
+                          "3 mm and +2.33 % at 0.6 mm, 2.5 mm (every f0 within 0.5 %); with h_B = h_C (the default) "
                           "at 0.6 mm all four beams meet the goals (torsion +1.45 %); see the README", strict=False)
 def test_theory_goals_coupled():
     """The issue's goals: coupled means within 2 % and f0 within 1 % of theory (Timoshenko's beam for

@@ -38,15 +38,17 @@ log = logging.getLogger(__name__)
 
 SPEED_SCENE = "validation-tension"
 # (label, overrides) of the coupled settings; the references are added in front
-LEAD_3R = "regions.dem_lead=3R"  # replaced by three mean radii of the run (the advisor's lead)
+LEAD_3R = "regions.dem_lead=auto"  # three mean radii of the run (the advisor's lead)
+NO_LEAD = "regions.dem_lead=0"      # the paper's settings: the DEM packed from the zone's face
 COUPLED_SETTINGS = (
     ("coupled, DEM on 1/5 (paper: L_B 10 mm, h_B 5 mm)", ["regions.dem_start=80mm", "coupling.L_B=10mm",
-                                                          "coupling.h_B=5mm"]),
+                                                          "coupling.h_B=5mm", NO_LEAD]),
     ("coupled, DEM on 1/5, lead 3 R", ["regions.dem_start=80mm", "coupling.L_B=10mm", "coupling.h_B=5mm",
                                        LEAD_3R]),
-    ("coupled, DEM on 1/5, h_B 2.5 mm", ["regions.dem_start=80mm", "coupling.L_B=10mm", "coupling.h_B=2.5mm"]),
-    ("coupled, DEM on 3/25, L_B 8 mm", ["regions.dem_start=88mm", "coupling.L_B=8mm", "coupling.h_B=4mm"]),
-    ("coupled, DEM on 2/5, L_B 10 mm", ["regions.dem_start=60mm", "coupling.L_B=10mm", "coupling.h_B=5mm"]),
+    ("coupled, DEM on 1/5, h_B 2.5 mm", ["regions.dem_start=80mm", "coupling.L_B=10mm", "coupling.h_B=2.5mm",
+                                         NO_LEAD]),
+    ("coupled, DEM on 3/25, L_B 8 mm", ["regions.dem_start=88mm", "coupling.L_B=8mm", "coupling.h_B=4mm", NO_LEAD]),
+    ("coupled, DEM on 2/5, L_B 10 mm", ["regions.dem_start=60mm", "coupling.L_B=10mm", "coupling.h_B=5mm", NO_LEAD]),
 )
 # The paper beam (L = 20 mm, D = 2 mm, R = 0.05 mm: ~75 000 particles in full): its coupled DEM holds 20 000
 # particles in the paper, ~26 000 of ours on [13, 20] mm (CNEM on [0, 15] mm, ~690 nodes against its 626)
@@ -170,9 +172,7 @@ def speed_accuracy_runs(radius: str | None, scene_name: str = SPEED_SCENE) -> li
         raise BdcoupleError(f"speed-accuracy has coupled settings for {sorted(SCENE_SETTINGS)}, not '{scene_name}'")
     base = list(SCENE_BASE[scene_name]) + ([f"dem.mean_radius={radius}"] if radius else [])
     runs = [("full DEM", base + ["model=dem"]), ("full CNEM", base + ["model=cnem"])]
-    lead = f"regions.dem_lead={3 * load_scene(scene_name, base).dem.mean_radius!r}"
-    runs += [(label, base + ["model=coupled"] + [lead if o == LEAD_3R else o for o in ov])
-             for label, ov in SCENE_SETTINGS[scene_name]]
+    runs += [(label, base + ["model=coupled"] + list(ov)) for label, ov in SCENE_SETTINGS[scene_name]]
     return runs
 
 

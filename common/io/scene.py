@@ -119,7 +119,8 @@ class Regions:
     ``dem_lead`` (coupled): the DEM packing starts that far before the zone, so that particle
     centres reach the zone's face x = dem_start (a packing's centres stop ~R inside its own end
     face, and the coupler shrinks the zone to the particles' hull); the particles in the lead
-    carry the weight eps and are not constrained."""
+    carry the weight eps and are not constrained. ``"auto"``: three mean radii
+    (:data:`common.numerics.coupling_rules.DEM_LEAD_RADII`), resolved when the scene is read."""
 
     dem_start: float = 0.01  # m
     dem_lead: float = 0.0  # m
@@ -296,7 +297,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
             "r_mu": ("dimensionless", "(0,2)")},
     "cnem": {"h": ("length", ">0"), "stabilisation": ("dimensionless", "[0,1]"),
              "mass": ("choice:inertia,lumped", "")},
-    "regions": {"dem_start": ("length", ">=0"), "dem_lead": ("length", ">=0")},
+    "regions": {"dem_start": ("length", ">=0"), "dem_lead": ("length|auto", ">=0")},
     "coupling": {"weight": ("choice:" + ",".join(WEIGHTS), ""), "alpha": ("dimensionless", "(0,1)"),
                  "eps": ("dimensionless", "(0,0.5)"), "l": ("length|auto", ">=0"), "h_B": ("length|auto", ">0"),
                  "L_B": ("length|auto", ">0"), "force_weighting": ("choice:" + ",".join(FORCE_WEIGHTINGS), "")},
@@ -434,6 +435,7 @@ def build_scene(raw: dict, text: str = "") -> Scene:
     conv["outputs"]["checkpoints"] = tuple(cps)
 
     _resolve_auto_coupling(conv)
+    _resolve_auto_lead(conv)
 
     scene = Scene(
         name=str(name), description=str(raw.get("description", "")), model=model, dim=dim,
@@ -471,6 +473,15 @@ def _resolve_auto_coupling(conv: dict) -> None:
         if k in auto:
             cp[k] = ch[k].value
     cp["auto"] = auto
+
+
+def _resolve_auto_lead(conv: dict) -> None:
+    """``regions.dem_lead = "auto"`` (None): DEM_LEAD_RADII mean particle radii (SI)."""
+    from common.numerics.coupling_rules import DEM_LEAD_RADII
+
+    reg = conv["regions"]
+    if "dem_lead" in reg and reg["dem_lead"] is None:
+        reg["dem_lead"] = DEM_LEAD_RADII * conv["dem"].get("mean_radius", DEM.mean_radius)
 
 
 def _check_notched_box(s: Scene) -> None:
