@@ -259,9 +259,11 @@ def test_step_load_plateaus_and_work_reference(tmp_path, geometry):
     assert s["incident_checkpoint"] == "cnem:CnemCheckPoint"
     # E_ref = external work at the end = 2 J (no initial energy); source is cnem.
     assert s["energy_reference_kind"] == "external_work" and s["energy_reference_J"] == pytest.approx(2.0)
-    assert s["reflected_energy_fraction"] == pytest.approx(0.8 / 2.0, abs=1e-12)
-    assert s["transmitted_energy_fraction"] == pytest.approx(0.98 / 2.0, abs=1e-12)
-    assert s["trapped_energy_fraction"] == pytest.approx(0.2 / 2.0, abs=1e-12)
+    # where the energy sits at the end, under its own name: no reflection measure for a step load
+    fe = s["final_energy_fractions"]
+    assert fe["cnem"] == pytest.approx(0.8 / 2.0, abs=1e-12) and fe["dem"] == pytest.approx(0.98 / 2.0, abs=1e-12)
+    assert fe["overlap"] == pytest.approx(0.2 / 2.0, abs=1e-12)
+    assert s["reflected_energy_fraction"] is None and s["energy_fraction_sum"] is None
     # total = 0.99 W - W = -0.01 W: max |total - 0| = 0.02 J over max(|0|, max mech = 1.98 J)
     assert s["energy_drift"] == pytest.approx(0.02 / 1.98, rel=1e-9)
     assert s["max_constraint_residual"] == pytest.approx(2e-11) and s["cond_A"] == 3.0

@@ -163,6 +163,10 @@ def _cmd_run(a) -> int:
                 if summary.get(k) is not None:
                     v = summary[k]
                     print(f"  {k:30s} {v:.6g}" if isinstance(v, float) else f"  {k:30s} {v}")
+            fe = summary.get("final_energy_fractions")
+            if fe and all(v is not None for v in fe.values()):
+                print(f"  {'energy at end / external work':30s} "
+                      + ", ".join(f"{k} {100 * v:.2f} %" for k, v in fe.items()))
             for line in _time_split_lines(summary.get("time_split")):
                 print(line)
     return code

@@ -257,7 +257,7 @@ def _energy_metrics(run: dict, solver_roles: list[str], model: str | None, sourc
     """energy_drift and the reflected / transmitted / trapped energy fractions (see :func:`summarize`)."""
     out: dict[str, Any] = {"energy_drift": None, "reflected_energy_fraction": None,
                            "transmitted_energy_fraction": None, "trapped_energy_fraction": None,
-                           "energy_reference_J": None, "energy_reference_kind": None,
+                           "final_energy_fractions": None, "energy_reference_J": None, "energy_reference_kind": None,
                            "initial_energy_J": None, "final_external_work_J": None}
     if not solver_roles:
         return out
@@ -289,13 +289,18 @@ def _energy_metrics(run: dict, solver_roles: list[str], model: str | None, sourc
     out["energy_reference_J"], out["energy_reference_kind"] = e_ref, kind
     pure_s = en.models[source]["pure"]
     pure_o = en.models[other]["pure"]
-    if pure_s is not None:
-        out["reflected_energy_fraction"] = float(pure_s[-1] / e_ref)
-    if pure_o is not None:
-        out["transmitted_energy_fraction"] = float(pure_o[-1] / e_ref)
     ov = [en.models[r]["overlap"] for r in SOLVER_ROLES]
-    if all(v is not None for v in ov):
-        out["trapped_energy_fraction"] = float((ov[0][-1] + ov[1][-1]) / e_ref)
+    fractions = {source: None if pure_s is None else float(pure_s[-1] / e_ref),
+                 other: None if pure_o is None else float(pure_o[-1] / e_ref),
+                 "overlap": float((ov[0][-1] + ov[1][-1]) / e_ref) if all(v is not None for v in ov) else None}
+    if kind == "external_work":
+        # a step load keeps working on the source side: where its energy sits at the end is no measure
+        # of reflection (the plateaus' reflection_coefficient is); reported as such, under its own name
+        out["final_energy_fractions"] = fractions
+        return out
+    out["reflected_energy_fraction"] = fractions[source]
+    out["transmitted_energy_fraction"] = fractions[other]
+    out["trapped_energy_fraction"] = fractions["overlap"]
     return out
 
 
@@ -733,10 +738,13 @@ def summarize(run_dir) -> dict:
       source_side = "dem", reflected = dem ``energy/pure`` at the last sample
       / E_ref, transmitted = cnem ``energy/pure`` last / E_ref, trapped =
       (dem + cnem ``energy/overlap``) last / E_ref (roles swapped for
-      source_side = "cnem").  E_ref (``energy_reference_J``) is the initial
-      kinetic + internal energy if it is > 0 (more than 1e-9 of the largest
-      total, a packet), otherwise the total external work at the end (a
-      step load);
+      source_side = "cnem"), where E_ref (``energy_reference_J``) is the initial
+      kinetic + internal energy (more than 1e-9 of the largest total: a packet);
+    * ``final_energy_fractions`` ({dem, cnem, overlap}, -), coupled step loads
+      instead (no initial energy): the same three quantities over E_ref = the
+      total external work at the end. The load keeps working on its side, so
+      they say where the energy sits at the end, not what was reflected (the
+      plateaus' ``reflection_coefficient`` does);
     * ``transmission_coefficient`` t and ``reflection_coefficient`` r (-):
       signed amplitude ratios of the main pulse from the velocity histories
       at the incident checkpoint I (run.h5 attr ``incident_checkpoint``,
