@@ -59,11 +59,11 @@ def test_default_scene_is_the_coupled_paper_beam(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     s = summary(run)
     assert s["scene"] == "paper-beam-reduced" and s["model"] == "coupled"
-    # ~10 particles across the diameter (R = 0.1 mm): measured +0.13 % (+2.0 % before the DEM's wall-layer
+    # ~10 particles across the diameter (R = 0.1 mm): measured +0.13 % with the 3 R lead (+2.0 % before the DEM's wall-layer
     # correction); 4 % keeps a margin for other
     # packings and still fails a coupling that loses or adds stiffness (the paper's coupled runs were ~5 % off)
     assert s["u_mean"] == pytest.approx(s["theory_u_mean"], rel=0.04)
-    assert s["f0"] == pytest.approx(s["theory_f0"], rel=0.01)  # measured +0.36 %; the 1 %
+    assert s["f0"] == pytest.approx(s["theory_f0"], rel=0.01)  # measured +0.27 %; the 1 %
     assert s["max_constraint_residual"] < 1e-10  # m/s, round-off on ~25 m/s velocities
     assert s["energy_drift"] < 0.01  # the 1 % bound for the coupled beam
     assert (run / "report" / "free_end.png").exists()

@@ -55,6 +55,7 @@ LONG_BEAM = [
     '{name="OverlapCnemCheckPoint", model="cnem", x="19 mm"}, {name="OverlapDemCheckPoint", model="dem", x="19 mm"}, '
     '{name="DemCheckPoint", model="dem", x="29 mm"}]',
     "outputs.interval=2",
+    "regions.dem_lead=0",  # the paper's settings: the DEM packed from the zone's face (the tables below)
 ]
 # DemCheckPoint at (L + b0) / 2: the incident and reflected plateau windows are then equally long,
 # 2 (x - b1) / c minus the settling time, whatever L_B
