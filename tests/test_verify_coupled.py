@@ -20,9 +20,11 @@ Why the issue's goal (coupled history within 2 % of the own full DEM) is not ass
 beam is 80 % continuum, and one full DEM's f0 differs from the continuum's by ~1 % at R = 1 mm
 (packing to packing: tension f0 -0.8 to -2.3 % over seeds 0-3), which accumulates phase over the
 three periods compared; test_coupled_within_the_full_dem_seed_scatter compares the coupled
-distance with that of other packings' full DEMs instead. At R = 1 mm, h_C = 3 mm, h_B (2.5-5 mm)
-and l (0.5-2 h_B) changed the coupled tension rel L2 by <= 0.02 %, and the DEM lead moved it
-(tension: mean error +2.1 % -> +0.7 %, rel L2 to the full CNEM 2.6 % -> 2.1 %). At R = 0.6 mm,
+distance with that of other packings' full DEMs instead. At R = 1 mm, h_C = 3 mm, before the DEM
+lead, h_B (2.5-5 mm) and l (0.5-2 h_B) changed the coupled tension rel L2 by <= 0.02 %, and the lead
+moved it (tension: mean error +2.1 % -> +0.7 %, rel L2 to the full CNEM 2.6 % -> 2.1 %); with the
+lead, h_B = h_C = 3 mm against 5 mm: tension rel L2 3.33 against 3.01 %, torsion mean +2.19 against
++2.61 %. At R = 0.6 mm,
 h_C = 2.5 mm the mediator matters: h_B = h_C = 2.5 mm (now the default) against the paper's
 5 mm takes the coupled means from +0.53 to +0.19 % (tension) and +2.33 to +1.45 % (torsion),
 bending -0.42 to -0.15 % (Timoshenko); the 5 mm mediator (57 nodes) ties the models too loosely.
