@@ -316,6 +316,36 @@ def largest_bonded_component(n: int, pairs: np.ndarray) -> np.ndarray:
 CLAMP_DEPTH = 3.0
 
 
+def inertia_matched_density(x: np.ndarray, radius: np.ndarray, depth: np.ndarray, mass: float,
+                            diameter: float, layer: float | None = None) -> np.ndarray:
+    """(n,) particle densities, one for the bulk and one for the lateral wall layer (centres less
+    than ``layer`` mean radii, default the bonds' SURFACE_LAYER, from the surface: ``depth``), such
+    that the spheres carry the cylinder's ``mass`` and its polar moment of inertia about the axis,
+    mass D^2 / 8 (orbit m (y^2 + z^2) plus spin 2/5 m a^2).
+
+    Why: the packing's outer centres stop ~R inside the surface, so one uniform density carries the
+    mass but not its distribution: the polar inertia of the validation beams came out 4.2 / 2.8 /
+    1.9 % below the continuum's at R = 1 / 0.6 / 0.4 mm (D = 20 mm), which lifts the torsional f0 by
+    +2.2 / +1.4 / +1.0 %. Mass per unit length, hence the axial and transverse modes, is unchanged;
+    the wall layer comes out ~1.2 times denser than the bulk.
+    """
+    from dem_solver.packing import SURFACE_LAYER
+
+    a = np.asarray(radius, float)
+    vol = 4.0 / 3.0 * math.pi * a**3
+    wall = np.asarray(depth, float) < (SURFACE_LAYER if layer is None else layer) * float(np.mean(a))
+    arm = x[:, 1] ** 2 + x[:, 2] ** 2 + 0.4 * a**2
+    if wall.all() or not wall.any():
+        raise ValueError("inertia-matched mass needs both a bulk and a wall layer (is the beam too thin?)")
+    lhs = np.array([[vol[~wall].sum(), vol[wall].sum()], [(vol * arm)[~wall].sum(), (vol * arm)[wall].sum()]])
+    rho_bulk, rho_wall = np.linalg.solve(lhs, [mass, mass * diameter**2 / 8.0])
+    if not (rho_bulk > 0 and rho_wall > 0):
+        raise ValueError(f"no positive densities match the polar inertia (bulk {rho_bulk:.4g}, wall {rho_wall:.4g})")
+    log.info("inertia-matched mass: wall layer (%.1f %% of the particles) %.4f times the bulk's density",
+             100.0 * wall.mean(), rho_wall / rho_bulk)
+    return np.where(wall, rho_wall, rho_bulk)
+
+
 def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
     """Pack, bond and load the scene's cylinder."""
     from dem_solver.geometry import Cylinder
@@ -347,10 +377,13 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
         first, rest = bonds_touching(pairs, _bridge_particles(scene, x), x.shape[0])
         pairs = pairs[np.concatenate([first, rest])]
     volume = domain.volume
-    density = mat.rho * volume / float(np.sum(4.0 / 3.0 * math.pi * radius**3))
+    lateral = 0.5 * D - np.hypot(x[:, 1], x[:, 2])
+    if dem.mass == "inertia":
+        density = inertia_matched_density(x, radius, lateral, mat.rho * volume, D)
+    else:
+        density = mat.rho * volume / float(np.sum(4.0 / 3.0 * math.pi * radius**3))
     state = ParticleState.from_spheres(x, radius, density)
     # the wall layer's bonds (lateral surface) stiffened as in the calibration boxes (packing.surface_bond_factor)
-    lateral = 0.5 * D - np.hypot(x[:, 1], x[:, 2])
     e_mu = dem.E_mu * surface_bond_factor(lateral, pairs, float(np.mean(radius)))
     bonds = BondSet.from_positions(x, radius, pairs, e_mu, dem.r_mu, dem.nu_mu)
     layer = 2.0 * dem.mean_radius

@@ -118,21 +118,22 @@ class ParticleState:
         return self.x.shape[0]
 
     @classmethod
-    def from_spheres(cls, x: np.ndarray, radius: np.ndarray | float, density: float) -> "ParticleState":
+    def from_spheres(cls, x: np.ndarray, radius: np.ndarray | float, density: np.ndarray | float) -> "ParticleState":
         """Spheres at rest with identity orientation.
 
-        m = density * 4/3 pi R^3, I = 2/5 m R^2. ``density`` (kg/m^3) is the
-        particle density, i.e. rho_macro / compactness for a packing that must
-        carry the macroscopic mass (PHYSICS.md section 1).
+        m = density * 4/3 pi R^3, I = 2/5 m R^2. ``density`` (kg/m^3, one or one per
+        sphere) is the particle density, i.e. rho_macro / compactness for a packing that
+        must carry the macroscopic mass (PHYSICS.md section 1).
         """
         x = np.ascontiguousarray(x, dtype=float)
         if x.ndim != 2 or x.shape[1] != 3:
             raise ValueError(f"x must have shape (n, 3), got {x.shape}")
         n = x.shape[0]
         r = np.broadcast_to(np.asarray(radius, dtype=float), (n,)).copy()
-        if not density > 0:
+        rho = np.broadcast_to(np.asarray(density, dtype=float), (n,))
+        if not np.all(rho > 0):
             raise ValueError(f"density must be > 0, got {density!r}")
-        m = density * 4.0 / 3.0 * np.pi * r**3
+        m = rho * 4.0 / 3.0 * np.pi * r**3
         q = np.zeros((n, 4))
         q[:, 0] = 1.0
         return cls(x=x.copy(), v=np.zeros((n, 3)), q=q, w=np.zeros((n, 3)),

@@ -182,3 +182,27 @@ def test_torque_load_has_no_net_force_and_the_probe_ignores_translation():
     d = theta * np.cross(np.array([1.0, 0.0, 0.0]), x - x.mean(axis=0)) + s
     assert section_rotation(x, d) == pytest.approx(theta, rel=1e-12)
     assert abs(section_rotation(x, np.broadcast_to(s, x.shape))) < 1e-18
+
+
+def test_inertia_matched_mass_carries_the_polar_inertia():
+    """dem.mass = inertia: the spheres carry the cylinder's mass and its polar moment of inertia
+    M D^2 / 8 (to round-off: two densities solve the two equations exactly); the uniform density
+    carries the mass only, its polar inertia short by the outer centres' ~R from the surface."""
+    scene = load_scene("validation-torsion", SMALL)
+    D, rho = scene.geometry.diameter, scene.material.rho
+    # the packed cylinder: the beam plus the clamp's support behind x = 0
+    volume = math.pi * D**2 / 4 * (scene.geometry.length + CLAMP_DEPTH * scene.dem.mean_radius)
+
+    def polar(st):
+        return float(np.sum(st.mass * (st.x[:, 1] ** 2 + st.x[:, 2] ** 2) + st.inertia))
+
+    uniform = build_beam(scene).state
+    matched = build_beam(load_scene("validation-torsion", SMALL + ["dem.mass=inertia"])).state
+    assert np.array_equal(uniform.x, matched.x)
+    for st in (uniform, matched):
+        assert st.mass.sum() == pytest.approx(rho * volume, rel=1e-12)
+    J = rho * volume * D**2 / 8
+    assert polar(matched) == pytest.approx(J, rel=1e-12)
+    assert polar(uniform) < 0.95 * J        # D/R = 10: the outer layer's mass sits ~R inside the surface
+    dens = matched.mass / (4.0 / 3.0 * math.pi * matched.radius**3)
+    assert np.unique(np.round(dens / dens.min(), 12)).size == 2 and 1.0 < dens.max() / dens.min() < 2.0

@@ -86,6 +86,10 @@ class DEM:
     ``seed``, bonded where the gap is below ``bond_gap`` times the mean radius, by
     Euler-Bernoulli beams of modulus ``E_mu``, Poisson ratio ``nu_mu`` and radius
     ``r_mu`` times the mean radius of the pair (paper Table 3 for silica).
+
+    ``mass`` (3D beams): ``uniform``, one particle density carrying the continuum's mass; or
+    ``inertia``, the lateral wall layer's particles denser than the bulk's so that the beam also
+    carries the continuum's polar moment of inertia (:func:`dem_solver.beam3d.inertia_matched_density`).
     """
 
     mean_radius: float = 5e-5  # m
@@ -95,6 +99,7 @@ class DEM:
     E_mu: float = 265e9  # Pa
     nu_mu: float = 0.3
     r_mu: float = 0.71
+    mass: str = "uniform"
 
 
 @dataclass(frozen=True)
@@ -294,7 +299,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "material": {"E": ("pressure", ">0"), "nu": ("dimensionless", "[0,0.5)"), "rho": ("density", ">0")},
     "dem": {"mean_radius": ("length", ">0"), "dispersion": ("dimensionless", "[0,0.5)"), "seed": ("int", ">=0"),
             "bond_gap": ("dimensionless", "[0,0.5)"), "E_mu": ("pressure", ">0"), "nu_mu": ("dimensionless", "[0,0.5)"),
-            "r_mu": ("dimensionless", "(0,2)")},
+            "r_mu": ("dimensionless", "(0,2)"), "mass": ("choice:uniform,inertia", "")},
     "cnem": {"h": ("length", ">0"), "stabilisation": ("dimensionless", "[0,1]"),
              "mass": ("choice:inertia,lumped", "")},
     "regions": {"dem_start": ("length", ">=0"), "dem_lead": ("length|auto", ">=0")},
