@@ -185,7 +185,7 @@ def test_torque_load_has_no_net_force_and_the_probe_ignores_translation():
 
 
 def test_inertia_matched_mass_carries_the_polar_inertia():
-    """dem.mass = inertia: the spheres carry the cylinder's mass and its polar moment of inertia
+    """dem.mass = inertia (the default): the spheres carry the cylinder's mass and its polar moment of inertia
     M D^2 / 8 (to round-off: two densities solve the two equations exactly); the uniform density
     carries the mass only, its polar inertia short by the outer centres' ~R from the surface."""
     scene = load_scene("validation-torsion", SMALL)
@@ -196,8 +196,8 @@ def test_inertia_matched_mass_carries_the_polar_inertia():
     def polar(st):
         return float(np.sum(st.mass * (st.x[:, 1] ** 2 + st.x[:, 2] ** 2) + st.inertia))
 
-    uniform = build_beam(scene).state
-    matched = build_beam(load_scene("validation-torsion", SMALL + ["dem.mass=inertia"])).state
+    uniform = build_beam(load_scene("validation-torsion", SMALL + ["dem.mass=uniform"])).state
+    matched = build_beam(scene).state                                  # the default
     assert np.array_equal(uniform.x, matched.x)
     for st in (uniform, matched):
         assert st.mass.sum() == pytest.approx(rho * volume, rel=1e-12)

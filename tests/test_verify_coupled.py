@@ -28,9 +28,12 @@ lead, h_B = h_C = 3 mm against 5 mm: tension rel L2 3.33 against 3.01 %, torsion
 h_C = 2.5 mm the mediator matters: h_B = h_C = 2.5 mm (now the default) against the paper's
 5 mm takes the coupled means from +0.53 to +0.19 % (tension) and +2.33 to +1.45 % (torsion),
 bending -0.42 to -0.15 % (Timoshenko); the 5 mm mediator (57 nodes) ties the models too loosely.
-At R = 0.4 mm (h_B = h_C = 2.5 mm) the coupled tension beam is 1.24 % from its full DEM; torsion is
-6.57 % (aligned 1.20 %: the full DEM's torsional f0 is +0.65 %, the CNEM's -0.59 %), the initial-velocity
-beam 2.43 % (equal f0s; the 2.5 mm CNEM disperses the higher modes: the full CNEM is 2.60 % away).
+At R = 0.4 mm (h_B = h_C = 2.5 mm, uniform DEM mass) the coupled tension beam is 1.24 % from its full
+DEM; torsion is 6.57 % (aligned 1.20 %: the full DEM's torsional f0 is +0.65 %, the CNEM's -0.59 %), the
+initial-velocity beam 2.43 % (equal f0s; the 2.5 mm CNEM disperses the higher modes: the full CNEM is
+2.60 % away). Most of that torsional f0 was the uniform density's polar-inertia deficit (+1.0 % at 0.4 mm,
++1.4 % at 0.6 mm): with dem.mass = inertia (now the default) the 0.6 mm torsion beam is 1.67 % from its
+full DEM (uniform, h_B 5 mm: 5.87 %), tension 2.34 % and initial velocity 4.67 % as before.
 Asserted: constraint residual < 1e-8 m/s, and the coupling adds at most 1 % (means) and 0.5 %
 (f0) to the larger error of its two models against theory. The 2 % rel-L2 goal and the theory
 goals (means 2 %, f0 1 %) are xfail tests, reported in the table.

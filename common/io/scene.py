@@ -87,9 +87,10 @@ class DEM:
     Euler-Bernoulli beams of modulus ``E_mu``, Poisson ratio ``nu_mu`` and radius
     ``r_mu`` times the mean radius of the pair (paper Table 3 for silica).
 
-    ``mass`` (3D beams): ``uniform``, one particle density carrying the continuum's mass; or
-    ``inertia``, the lateral wall layer's particles denser than the bulk's so that the beam also
-    carries the continuum's polar moment of inertia (:func:`dem_solver.beam3d.inertia_matched_density`).
+    ``mass`` (3D beams): ``inertia`` (default), the lateral wall layer's particles denser than the
+    bulk's so that the beam carries the continuum's mass and its polar moment of inertia
+    (:func:`dem_solver.beam3d.inertia_matched_density`); or ``uniform``, one particle density
+    carrying the mass only (the polar inertia ~2-4 % short: torsional f0 1-2 % high).
     """
 
     mean_radius: float = 5e-5  # m
@@ -99,7 +100,7 @@ class DEM:
     E_mu: float = 265e9  # Pa
     nu_mu: float = 0.3
     r_mu: float = 0.71
-    mass: str = "uniform"
+    mass: str = "inertia"
 
 
 @dataclass(frozen=True)
