@@ -59,7 +59,7 @@ def test_default_scene_is_the_coupled_paper_beam(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     s = summary(run)
     assert s["scene"] == "paper-beam-reduced" and s["model"] == "coupled"
-    # ~10 particles across the diameter (R = 0.1 mm): measured +0.13 % with the 3 R lead (+2.0 % before the DEM's wall-layer
+    # ~10 particles across the diameter (R = 0.1 mm): measured +0.16 % with the 3 R lead and the inertia-matched mass (+2.0 % before the DEM's wall-layer
     # correction); 4 % keeps a margin for other
     # packings and still fails a coupling that loses or adds stiffness (the paper's coupled runs were ~5 % off)
     assert s["u_mean"] == pytest.approx(s["theory_u_mean"], rel=0.04)
