@@ -28,8 +28,8 @@ lead, h_B = h_C = 3 mm against 5 mm: tension rel L2 3.33 against 3.01 %, torsion
 h_C = 2.5 mm the mediator matters: h_B = h_C = 2.5 mm (now the default) against the paper's
 5 mm takes the coupled means from +0.53 to +0.19 % (tension) and +2.33 to +1.45 % (torsion),
 bending -0.42 to -0.15 % (Timoshenko); the 5 mm mediator (57 nodes) ties the models too loosely.
-At R = 0.4 mm (h_B = h_C = 2.5 mm, uniform DEM mass) the coupled tension beam is 1.24 % from its full
-DEM; torsion is 6.57 % (aligned 1.20 %: the full DEM's torsional f0 is +0.65 %, the CNEM's -0.59 %), the
+At R = 0.4 mm (h_B = h_C = 2.5 mm, uniform DEM mass) the coupled tension and bending beams are 1.24 and
+1.65 % from their full DEMs; torsion is 6.57 % (aligned 1.20 %: the full DEM's torsional f0 is +0.65 %, the CNEM's -0.59 %), the
 initial-velocity beam 2.43 % (equal f0s; the 2.5 mm CNEM disperses the higher modes: the full CNEM is
 2.60 % away). Most of that torsional f0 was the uniform density's polar-inertia deficit (+1.0 % at 0.4 mm,
 +1.4 % at 0.6 mm): with dem.mass = inertia (now the default) the 0.6 mm torsion beam is 1.67 % from its
@@ -268,7 +268,7 @@ def test_validation_table_written():
 
 @pytest.mark.xfail(reason="the full DEM's own f0 differs from the continuum's by ~1 % (R = 1 mm; -0.95 to +0.46 % "
                           "at 0.6 mm), which accumulates phase over the periods compared: see the module doc and "
-                          "the f0-aligned column. At 0.4 mm, h_B = h_C = 2.5 mm tension meets it (1.24 %), torsion "
+                          "the f0-aligned column. At 0.4 mm, h_B = h_C = 2.5 mm tension (1.24 %) and bending (1.65 %) meet it, torsion "
                           "(DEM f0 +0.65 %, CNEM -0.59 %: 6.57 %, aligned 1.20 %) and the initial-velocity beam "
                           "(2.43 %; the full CNEM 2.60 %) do not", strict=False)
 def test_rel_l2_goal_against_own_full_dem():
