@@ -292,3 +292,14 @@ def test_sigkilled_participant_is_detected(transports):
     assert "dem" not in parent.alive()
     with pytest.raises(ParticipantDied):
         parent.check()  # sticky
+
+
+def test_free_tcp_port_skips_the_ports_handed_out():
+    """The launcher picks its leader's port and then its own: the second pick must not return the
+    first (closed again, the OS may hand it out twice; the launcher then held its leader's port)."""
+    first = free_tcp_port()
+    taken = {first}
+    for _ in range(20):
+        p = free_tcp_port(exclude=taken)
+        assert p not in taken and 0 < p < 65536
+        taken.add(p)

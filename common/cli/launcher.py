@@ -158,7 +158,8 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     scene_path = run_dir / "scene.toml"
     scene_path.write_text(scene.text, encoding="utf-8")
-    endpoint = local_endpoint(free_tcp_port())
+    leader_port = free_tcp_port()
+    endpoint = local_endpoint(leader_port)
     leader = "interface" if scene.model == "coupled" else scene.roles[0]
     base = bdcouple_command()
     t0 = time.perf_counter()
@@ -168,7 +169,7 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
     failed: Child | None = None
     # the launcher listens too: zenoh peers do not relay, and a connect-only peer can only be dialed through
     # gossip if it listens, so this is how a solver's set-up progress (a cold packing) reaches it directly
-    with Transport(run_id, "launcher", listen=[local_endpoint(free_tcp_port())], connect=[endpoint],
+    with Transport(run_id, "launcher", listen=[local_endpoint(free_tcp_port(exclude={leader_port}))], connect=[endpoint],
                    timeout=scene.transport.timeout) as tr:
         tr.subscribe(P.PROGRESS)
         try:

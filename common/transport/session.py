@@ -147,15 +147,27 @@ _KEEP_ALIVE = 4
 _FORBIDDEN = frozenset("*$?#@ \t\n")
 
 
-def free_tcp_port() -> int:
-    """Return a TCP port that was free on 127.0.0.1 a moment ago.
+def free_tcp_port(exclude=()) -> int:
+    """Return a TCP port that was free on 127.0.0.1 a moment ago and is not in ``exclude``.
 
     Binds port 0 and closes the socket, so another process could grab the
-    port before it is used; good enough for tests and local runs.
+    port before it is used; good enough for tests and local runs. ``exclude``:
+    ports already handed out and not bound yet (the OS may return a closed
+    port again: the launcher's own port once equalled its leader's, which then
+    could not listen).
     """
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    held = []
+    try:
+        while True:
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            held.append(s)  # kept bound while looking, so the OS hands out another one
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+            if port not in exclude:
+                return port
+    finally:
+        for s in held:
+            s.close()
 
 
 def local_endpoint(port: int) -> str:
