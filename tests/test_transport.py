@@ -303,3 +303,35 @@ def test_free_tcp_port_skips_the_ports_handed_out():
         p = free_tcp_port(exclude=taken)
         assert p not in taken and 0 < p < 65536
         taken.add(p)
+
+
+def test_free_tcp_port_retries_when_the_os_returns_an_excluded_port(monkeypatch):
+    """The OS seldom hands out the same closed port twice, so the test above can pass without the
+    exclusion: here the sockets report the excluded port first (as the OS once did in CI), and the
+    pick must go on to the next one and close every socket it bound."""
+    import types
+
+    from common.transport import session
+
+    reported = iter([40001, 40001, 40002])   # the leader's port twice, then another
+    made = []
+
+    class FakeSocket:
+        def __init__(self, *args):
+            self.port, self.closed = next(reported), False
+            made.append(self)
+
+        def bind(self, addr):
+            assert addr == ("127.0.0.1", 0)
+
+        def getsockname(self):
+            return ("127.0.0.1", self.port)
+
+        def close(self):
+            self.closed = True
+
+    fake = types.SimpleNamespace(socket=FakeSocket, AF_INET=session.socket.AF_INET,
+                                 SOCK_STREAM=session.socket.SOCK_STREAM)
+    monkeypatch.setattr(session, "socket", fake)
+    assert session.free_tcp_port(exclude={40001}) == 40002
+    assert len(made) == 3 and all(s.closed for s in made)
