@@ -28,15 +28,16 @@ lead, h_B = h_C = 3 mm against 5 mm: tension rel L2 3.33 against 3.01 %, torsion
 h_C = 2.5 mm the mediator matters: h_B = h_C = 2.5 mm (now the default) against the paper's
 5 mm takes the coupled means from +0.53 to +0.19 % (tension) and +2.33 to +1.45 % (torsion),
 bending -0.42 to -0.15 % (Timoshenko); the 5 mm mediator (57 nodes) ties the models too loosely.
-At R = 0.4 mm (h_B = h_C = 2.5 mm, uniform DEM mass) the coupled tension and bending beams are 1.24 and
-1.65 % from their full DEMs; torsion is 6.57 % (aligned 1.20 %: the full DEM's torsional f0 is +0.65 %, the CNEM's -0.59 %), the
-initial-velocity beam 2.43 % (equal f0s; the 2.5 mm CNEM disperses the higher modes: the full CNEM is
-2.60 % away). Most of that torsional f0 was the uniform density's polar-inertia deficit (+1.0 % at 0.4 mm,
-+1.4 % at 0.6 mm): with dem.mass = inertia (now the default) the 0.6 mm torsion beam is 1.67 % from its
-full DEM (uniform, h_B 5 mm: 5.87 %), tension 2.34 % and initial velocity 4.67 % as before.
+At R = 0.4 mm (dem.mass = inertia, the default) with h_B = h_C = 2 mm all four coupled beams are within
+2 % of their own full DEMs (tension 0.95 %, bending 1.30 %, torsion 1.62 %, initial velocity 1.95 %), and
+test_rel_l2_goal_against_own_full_dem is a plain test there; at 2.5 mm torsion (2.61 %: the CNEM's
+torsional f0 -0.59 % against the DEM's -0.32 %) and the initial-velocity beam (2.59 %: the coarser CNEM
+disperses the higher axial modes) are not. With the uniform DEM mass the torsion beam was 6.57 % away
+(the polar-inertia deficit lifted the DEM's f0 by ~1 %).
 Asserted: constraint residual < 1e-8 m/s, and the coupling adds at most 1 % (means) and 0.5 %
-(f0) to the larger error of its two models against theory. The 2 % rel-L2 goal and the theory
-goals (means 2 %, f0 1 %) are xfail tests, reported in the table.
+(f0) to the larger error of its two models against theory. The theory goals (means 2 %, f0 1 %) are
+an xfail test, and so is the 2 % rel-L2 goal except at R <= 0.4 mm, h_B, h_C <= 2 mm; both are reported
+in the table.
 
 At BDCOUPLE_VERIFY_RADIUS=0.7mm the coupled DEM packing (with the lead) once held a bonded pair of
 loaded particles detached from the body, which flew off under the load (tension mean 43x theory);
@@ -266,11 +267,15 @@ def test_validation_table_written():
     assert text.count("| coupled |") == len(ROWS)
 
 
-@pytest.mark.xfail(reason="the full DEM's own f0 differs from the continuum's by ~1 % (R = 1 mm; -0.95 to +0.46 % "
-                          "at 0.6 mm), which accumulates phase over the periods compared: see the module doc and "
-                          "the f0-aligned column. At 0.4 mm, h_B = h_C = 2.5 mm tension (1.24 %) and bending (1.65 %) meet it, torsion "
-                          "(DEM f0 +0.65 %, CNEM -0.59 %: 6.57 %, aligned 1.20 %) and the initial-velocity beam "
-                          "(2.43 %; the full CNEM 2.60 %) do not", strict=False)
+# the goal is met by all four beams at R = 0.4 mm with h_B = h_C = 2 mm (README): a plain test at that size and
+# finer, an xfail one (reported in the table) at the coarser, faster defaults
+GOAL_MET = all(parse_quantity(v, "length") <= bound * (1 + 1e-9) for v, bound in ((RADIUS, 0.4e-3), (HC, 2e-3), (HB, 2e-3)))
+
+
+@pytest.mark.xfail(not GOAL_MET, reason="the full DEM's own f0 differs from the continuum's by ~1 % at R = 1 mm (-0.95 "
+                          "to +0.46 % at 0.6 mm), which accumulates phase over the periods compared: see the module doc and "
+                          "the f0-aligned column; at 0.4 mm, h_C = 2.5 mm torsion (2.61 %) and the initial-velocity beam "
+                          "(2.59 %) miss it by the coarser continuum's", strict=False)
 def test_rel_l2_goal_against_own_full_dem():
     """The issue's goal: coupled free-end history within 2 % (rel L2) of the own full-DEM one."""
     if not ROWS:
