@@ -57,13 +57,18 @@ def test_speed_settings_are_valid_scenes(scene_name):
 
     runs = speed_accuracy_runs("0.4mm" if scene_name == "validation-tension" else None, scene_name)
     models = [load_scene(scene_name, ov).model for _, ov in runs]
-    assert models[:2] == ["dem", "cnem"] and set(models[2:]) == {"coupled"}
-    for _, ov in runs[2:]:
+    full = [label.startswith("full ") for label, _ in runs]
+    assert models[:2] == ["dem", "cnem"] and all(full[:2]) and set(models[1:sum(full)]) == {"cnem"}
+    assert set(models[sum(full):]) == {"coupled"} and not any(full[sum(full):])   # references first
+    for _, ov in runs[sum(full):]:
         sc = load_scene(scene_name, ov)
         lo, hi = sc.dem_extent
         assert 0 < lo < hi == sc.geometry.length
-    if scene_name == "validation-tension":  # the continuum of the full CNEM and the coupled runs alike
-        assert {load_scene(scene_name, ov).cnem.h for _, ov in runs[1:]} == {2.5e-3}
+    if scene_name == "validation-tension":  # the continuum of the full CNEM and the coupled runs alike,
+        # 2.5 mm but in the rows that name the finer one (a full CNEM and a coupled run at 2 mm)
+        h = {label: load_scene(scene_name, ov).cnem.h for label, ov in runs[1:]}
+        assert {k for k, v in h.items() if v != 2.5e-3} == {k for k in h if "h_C = 2 mm" in k} and len(h) > 2
+        assert {v for k, v in h.items() if "h_C = 2 mm" in k} == {2e-3}
     with pytest.raises(BdcoupleError, match="not 'notched-beam'"):
         speed_accuracy_runs(None, "notched-beam")
 

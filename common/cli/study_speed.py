@@ -47,6 +47,9 @@ COUPLED_SETTINGS = (
                                        LEAD_3R]),
     ("coupled, DEM on 1/5, h_B 2.5 mm", ["regions.dem_start=80mm", "coupling.L_B=10mm", "coupling.h_B=2.5mm",
                                          NO_LEAD]),
+    # the setting where all four validation beams meet the 2 % goal at R = 0.4 mm (verify coupled, README)
+    ("coupled, DEM on 1/5, h_B = h_C = 2 mm, lead 3 R", ["regions.dem_start=80mm", "coupling.L_B=10mm", "cnem.h=2mm",
+                                                         "coupling.h_B=2mm", LEAD_3R]),
     ("coupled, DEM on 3/25, L_B 8 mm", ["regions.dem_start=88mm", "coupling.L_B=8mm", "coupling.h_B=4mm", NO_LEAD]),
     ("coupled, DEM on 2/5, L_B 10 mm", ["regions.dem_start=60mm", "coupling.L_B=10mm", "coupling.h_B=5mm", NO_LEAD]),
 )
@@ -65,6 +68,8 @@ SCENE_SETTINGS = {"validation-tension": COUPLED_SETTINGS, "paper-beam": PAPER_BE
 # paper's coupled setting 2.93 / 2.23 / 1.99 % at 4 / 3 / 2.5 mm; its CNEM at 2.5 mm (2 368 nodes, ~7 ms
 # a step) still steps beside the coupled DEM (~14 ms) on the other core.
 SCENE_BASE = {"validation-tension": ["cnem.h=2.5mm"], "paper-beam": []}
+# the continuum of the finer coupled setting, run alone as well
+FINER_CNEM = {"validation-tension": ("2mm",)}
 
 
 # ----------------------------------------------------------------------------- shared helpers
@@ -172,6 +177,8 @@ def speed_accuracy_runs(radius: str | None, scene_name: str = SPEED_SCENE) -> li
         raise BdcoupleError(f"speed-accuracy has coupled settings for {sorted(SCENE_SETTINGS)}, not '{scene_name}'")
     base = list(SCENE_BASE[scene_name]) + ([f"dem.mean_radius={radius}"] if radius else [])
     runs = [("full DEM", base + ["model=dem"]), ("full CNEM", base + ["model=cnem"])]
+    runs += [(f"full CNEM (h_C = {h.replace('mm', ' mm')})", base + ["model=cnem", f"cnem.h={h}"])
+             for h in FINER_CNEM.get(scene_name, ())]
     runs += [(label, base + ["model=coupled"] + list(ov)) for label, ov in SCENE_SETTINGS[scene_name]]
     return runs
 
