@@ -63,6 +63,7 @@ from common.numerics.nn3d import Triangulation, carve
 from common.numerics.model1d import default_checkpoints
 from common.numerics.sampling import energy_sample
 from common.numerics.scni import NodalIntegration, _elastic, lame, lumped_mass, scni, stiffness
+from common.numerics.spmv import SymmetricBlockMatrix
 from common.numerics.weights import continuum_weight
 from cnem_solver.nodes import NodeSet, NotchedBox, cylinder_nodes, notched_box_nodes
 
@@ -164,6 +165,7 @@ class CnemBeam3D:
     in_zone: np.ndarray = field(default=None)   # bool (n,), node in the bridging zone
     free_end: bool = True                       # the free-end face x = L belongs to this model
     K_energy: sp.csr_matrix | None = None       # particle form: the weighted K for the energies (K is W K0)
+    K_op: SymmetricBlockMatrix | None = None    # the step's K product (default: from K when it is symmetric)
     u: np.ndarray = field(default=None)
     v: np.ndarray = field(default=None)
     acc: np.ndarray = field(default=None)
@@ -180,6 +182,11 @@ class CnemBeam3D:
         self._K_energy_ff = (self.K_ff if self.K_energy is None
                              else self.K_energy[self._free][:, self._free].tocsr())
         self._fixed_nodes = self.fixed.reshape(n, 3)
+        if self.K_op is None and np.all(self._fixed_nodes == self._fixed_nodes[:, :1]):
+            try:   # symmetric blocks: a third of the CSR product's memory traffic (common.numerics.spmv)
+                self.K_op = SymmetricBlockMatrix.from_csr(self.K, self._fixed_nodes[:, 0])
+            except ValueError:   # not symmetric: the CSR product of the free block
+                self.K_op = None
         self._inv_m = (1.0 / self.mass).reshape(n, 3)
         for name in ("u", "v", "acc", "g"):
             if getattr(self, name) is None:
@@ -219,6 +226,10 @@ class CnemBeam3D:
 
     def internal_force(self, u: np.ndarray) -> np.ndarray:
         """-K u (n, 3) N on the free dofs (0 on clamped dofs) for displacements u (n, 3) m."""
+        if self.K_op is not None:
+            f = self.K_op.matvec(u)
+            np.negative(f, out=f)
+            return f
         f = np.zeros(u.size)
         f[self._free] = -(self.K_ff @ u.reshape(-1)[self._free])
         return f.reshape(u.shape)
@@ -310,6 +321,8 @@ class CnemBeam3D:
         cached = getattr(self, "_f_int_at", None)
         if self.K_energy is None and cached is not None and cached[0] == self.step:
             return cached[1]
+        if self.K_energy is None:
+            return self.internal_force(self.u)
         f = np.zeros(self.u.size)
         f[self._free] = -(self._K_energy_ff @ self.u.reshape(-1)[self._free])
         return f.reshape(self.u.shape)
@@ -470,13 +483,14 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
         m_dof = np.repeat(inertia_matched_mass(m_dof[0::3], x, polar), 3)
     n = nodes.n
     coupled = scene.model == "coupled"
-    K_energy = None
+    K_energy = K_op = K0 = None
     if coupled:
         alpha, bridge, in_zone = _bridge_weights(scene, x, h)
         K = weighted_stiffness(ni, mat.E, mat.nu, alpha, a=stabilisation)
         if scene.coupling.force_weighting == "particle":  # each node's own weight on its total force
             K_energy = K
-            K = (sp.diags(np.repeat(alpha, 3)) @ stiffness(ni, mat.E, mat.nu, a=stabilisation)).tocsr()
+            K0 = stiffness(ni, mat.E, mat.nu, a=stabilisation)
+            K = (sp.diags(np.repeat(alpha, 3)) @ K0).tocsr()
         m_dof = m_dof * np.repeat(alpha, 3)
     else:
         alpha, bridge, in_zone = np.ones(n), np.zeros(0, dtype=np.int64), np.zeros(n, bool)
@@ -488,6 +502,8 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
     if "right" in scene.bc.clamped:
         clamped |= x[:, 0] > x_hi - 0.5 * h_layer
     fixed = np.repeat(clamped, 3)
+    if K0 is not None:   # particle form: K = diag(alpha) K0, the symmetric K0 stored, its rows scaled
+        K_op = SymmetricBlockMatrix.from_csr(K0, clamped, row_scale=alpha)
     if np.any(clamped[bridge]):
         raise SceneError("bc.clamped", list(scene.bc.clamped), "a clamped end cannot lie in the bridging zone")
     free_end = abs(x_hi - g.length) < 1e-9 * g.length
@@ -512,7 +528,7 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
     beam = CnemBeam3D(role="cnem", scene=scene, nodes=nodes, tri=tri, ni=ni, K=K, mass=m_dof, fixed=fixed,
                       loaded=loaded, face_weight=w, load_dir=share, checkpoints=cps,
                       stabilisation=float(stabilisation), x0=x.copy(), alpha=alpha, bridge=bridge,
-                      in_zone=in_zone, free_end=free_end, K_energy=K_energy)
+                      in_zone=in_zone, free_end=free_end, K_energy=K_energy, K_op=K_op)
     if notched:
         beam._theory = notched_box_theory(scene)
     if coupled:

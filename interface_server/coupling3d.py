@@ -83,6 +83,7 @@ from cnem_solver.nodes import box_nodes, cylinder_nodes
 from common.errors import ProtocolError, SolverError
 from common.numerics.nn3d import KIND_INTERIOR, Triangulation, laplace_shape_functions
 from common.numerics.scni import _integration_points
+from common.numerics.spmv import Csr3
 from interface_server.coupling import Coupler, SideData
 
 log = logging.getLogger(__name__)
@@ -545,6 +546,9 @@ class Coupler3D:
             # per-step products precomputed: g_C = G_C lambda, g_D = G_D lambda (csr, transposes formed once)
             self._G_C = (sp.diags(-self.Minv_C) @ self._S_C.T).tocsr()
             self._G_D = (sp.diags(self.minv_D) @ self._S_D.T).tocsr()
+            # the same four products as serial (n, 3) kernels (common.numerics.spmv: ~1.5x scipy's)
+            self._k = {name: Csr3(M) for name, M in
+                       (("S_C", self._S_C), ("S_D", self._S_D), ("G_C", self._G_C), ("G_D", self._G_D))}
             self._A_solve = self._A(l, True)
             self.A = sp.kron(self._A_solve, sp.identity(3), format="csc")
         else:
@@ -574,7 +578,9 @@ class Coupler3D:
     def _project(self, v_c: np.ndarray, v_d: np.ndarray) -> np.ndarray:
         """C_C v_C - c_D v_D as (n_B, 3), m^4/s."""
         if self.block_diagonal:
-            return self._S_C @ v_c - self._S_D @ v_d
+            r = self._k["S_C"].matvec(v_c)
+            r -= self._k["S_D"].matvec(v_d)
+            return r
         return (self.C_C @ v_c.ravel() - self.c_D @ v_d.ravel()).reshape(-1, 3)
 
     def residual(self, v_c: np.ndarray, v_d: np.ndarray) -> np.ndarray:
@@ -592,9 +598,9 @@ class Coupler3D:
         v_c, v_d = self._check("cnem", v_c), self._check("dem", v_d)
         r = self._project(v_c, v_d)
         if self.block_diagonal:
-            lam = self._lu.solve(np.ascontiguousarray(r))
-            g_c = self._G_C @ lam
-            g_d = self._G_D @ lam
+            lam = self._lu.solve(r)
+            g_c = self._k["G_C"].matvec(lam)
+            g_d = self._k["G_D"].matvec(lam)
             # C_C (v_C + dt/2 g_C) - c_D (v_D + dt/2 g_D) = r - A lambda: one n_B x n_B product
             after = (float(np.max(np.abs((r - self._A_solve @ lam) / self.volumes[:, None])))
                      if residual else None)
