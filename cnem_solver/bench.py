@@ -8,9 +8,11 @@ about N nodes), then timed separately
 - ``shape``: the SCNI evaluation points and their Laplace shape functions;
 - ``ops``: the smoothed gradient operators of the nodal cells and sub-cells;
 - ``K``: the assembled stabilised stiffness (a = 0.5), ~1 240 nonzeros per dof row;
-- a velocity-Verlet step (internal force, kick, drift) with the assembled K (``step_K``) and
-  with the matrix-free G^T D G product (``step_mf``, :class:`~common.numerics.scni.ElasticOperator`,
-  which needs no K at all: the set-up then ends with ``ops``).
+- a velocity-Verlet step (internal force, kick, drift) with the assembled K as CSR (``step_K``),
+  as the engines store it, in symmetric 3 x 3 blocks (``step_sym``,
+  :class:`~common.numerics.spmv.SymmetricBlockMatrix`), and with the matrix-free G^T D G product
+  (``step_mf``, :class:`~common.numerics.scni.ElasticOperator`, which needs no K at all: the set-up
+  then ends with ``ops``).
 
 The fitted growth exponent p (cost ~ N^p) of every column comes from the sizes measured.
 Ratios are measured in one run on one machine; nothing here is asserted.
@@ -72,6 +74,7 @@ def _time_steps(apply, m, n_dof: int, steps: int) -> float:
 def _measure_one(n: int, steps: int, assemble: bool) -> dict:
     from common.numerics.nn3d import Triangulation
     from common.numerics.scni import ElasticOperator, lumped_mass, scni, stiffness
+    from common.numerics.spmv import SymmetricBlockMatrix
 
     nodes, h = _cylinder_for(n)
     t0 = time.perf_counter()
@@ -94,6 +97,8 @@ def _measure_one(n: int, steps: int, assemble: bool) -> dict:
         row["K_s"] = time.perf_counter() - t0
         row["K_nnz_per_row"] = K.nnz / K.shape[0]
         row["step_K_ms"] = 1e3 * _time_steps(lambda u: K @ u, m, 3 * tri.n_nodes, steps)
+        S = SymmetricBlockMatrix.from_csr(K)
+        row["step_sym_ms"] = 1e3 * _time_steps(lambda u: S.matvec(u).reshape(-1), m, 3 * tri.n_nodes, steps)
     row["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     return row
 
@@ -124,6 +129,7 @@ def growth_exponent(rows: list[dict], key: str) -> float | None:
 
 COLUMNS = (("tri_s", "tetrahedralisation (s)"), ("shape_s", "shape functions (s)"), ("ops_s", "operators (s)"),
            ("K_s", "K assembly (s)"), ("step_K_ms", "step, assembled K (ms)"),
+           ("step_sym_ms", "step, symmetric blocks (ms)"),
            ("step_mf_ms", "step, matrix-free (ms)"), ("peak_rss_mf_MiB", "peak RSS without K (MiB)"),
            ("peak_rss_MiB", "peak RSS (MiB)"))
 
