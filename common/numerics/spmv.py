@@ -12,8 +12,9 @@ upper blocks once, adding B x_j to row i and B^T x_i to row j.
 
 Measured (2-core Xeon, validation beam coupled at h_C = 2 mm: 4 370 nodes,
 5.50 M nonzeros, 610 790 blocks, one thread): scipy CSR 11.2 ms, scipy BSR
-10.9 ms, this kernel 3.3 ms per product (``bdcouple bench cnem`` has the
-sizes of the cylinder).
+10.9 ms, this kernel 4.6-4.7 ms per product (``bdcouple bench cnem`` has the
+sizes of the cylinder). Blocks stored in float32 on top of this gained
+nothing (5.7 against 5.4 ms): the bytes no longer bound the product.
 
 Rows and columns of clamped nodes are dropped (their blocks are not stored),
 so the product is that of the free-free block with zeros at the clamped
