@@ -541,14 +541,11 @@ class Coupler3D:
         self.C_C = self._full_operator("cnem", l)
         self.c_D = self._full_operator("dem", l)
         if self.block_diagonal:
-            self._S_C = self._scalar_operator("cnem", l)
-            self._S_D = self._scalar_operator("dem", l)
-            # per-step products precomputed: g_C = G_C lambda, g_D = G_D lambda (csr, transposes formed once)
-            self._G_C = (sp.diags(-self.Minv_C) @ self._S_C.T).tocsr()
-            self._G_D = (sp.diags(self.minv_D) @ self._S_D.T).tocsr()
-            # the same four products as serial (n, 3) kernels (common.numerics.spmv: ~1.5x scipy's)
-            self._k = {name: Csr3(M) for name, M in
-                       (("S_C", self._S_C), ("S_D", self._S_D), ("G_C", self._G_C), ("G_D", self._G_D))}
+            S_C, S_D = self._scalar_operator("cnem", l), self._scalar_operator("dem", l)
+            # the per-step products, transposes formed once: r = S_C v_C - S_D v_D, g_C = G_C lambda,
+            # g_D = G_D lambda, as serial (n, 3) kernels (common.numerics.spmv: ~1.5x scipy's products)
+            self._k = {"S_C": Csr3(S_C), "S_D": Csr3(S_D),
+                       "G_C": Csr3(sp.diags(-self.Minv_C) @ S_C.T), "G_D": Csr3(sp.diags(self.minv_D) @ S_D.T)}
             self._A_solve = self._A(l, True)
             self.A = sp.kron(self._A_solve, sp.identity(3), format="csc")
         else:

@@ -80,7 +80,7 @@ def test_csr3_matches_reference_and_scipy(shape):
     op = Csr3(A)
     want = A @ X
     got, ref = op.matvec(X), op.matvec_reference(X)
-    tol = ROUND_OFF * max(np.abs(want).max(initial=0.0), 1.0)
+    tol = ROUND_OFF * max(np.abs(want).max(initial=0.0), 1.0)   # (the empty matrix: an absolute floor)
     assert got.shape == ref.shape == (shape[0], 3)
     assert np.abs(ref - want).max(initial=0.0) < tol
     assert np.abs(got - ref).max(initial=0.0) < tol

@@ -89,15 +89,6 @@ class SymmetricBlockMatrix:
         np.cumsum(np.bincount(rows[up], minlength=n), out=indptr[1:])
         return cls(diag, indptr, cols[up], B.data[up], row_scale)
 
-    @property
-    def n_blocks(self) -> int:
-        """Stored 3 x 3 blocks (diagonal and strict upper)."""
-        return self.n + self.indices.size
-
-    @property
-    def nbytes(self) -> int:
-        return self.diag.nbytes + self.indptr.nbytes + self.indices.nbytes + self.blocks.nbytes
-
     def matvec(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """K u for u (n, 3) (or (3n,)); returns (n, 3), written into ``out`` when given."""
         U = np.ascontiguousarray(np.asarray(u, dtype=float).reshape(self.n, 3))
@@ -172,10 +163,6 @@ class Csr3:
         self.indptr = A.indptr.astype(np.int64)
         self.indices = A.indices.astype(np.int64)
         self.data = np.ascontiguousarray(A.data, dtype=float)
-
-    @property
-    def nnz(self) -> int:
-        return int(self.data.size)
 
     def matvec(self, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """A X for X (n, 3); returns (m, 3), written into ``out`` when given."""
