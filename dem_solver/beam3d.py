@@ -33,7 +33,7 @@ from common.numerics.beam_theory import energy_scale, scene_theory
 from common.numerics.model1d import default_checkpoints
 from common.numerics.sampling import energy_sample
 from dem_solver import integrator as vv
-from dem_solver.bonds import bonds_touching
+from dem_solver.bonds import as_range, bonds_touching
 from dem_solver.state import BondSet, ParticleState, quat_rotate
 
 log = logging.getLogger(__name__)
@@ -181,10 +181,11 @@ class Beam3D:
             self.dyn = vv.init(self.state, self.bonds, f_ext=self._f_ext(0.0), t_ext=self._t_ext(0.0),
                                fixed=self.clamped)
         # Coupled: the step is split so that the bridge velocities leave before the rest of the bond
-        # forces are computed (predict / predict_rest); the bonds of the bridge particles go first.
+        # forces are computed (predict / predict_rest); the bonds of the bridge particles go first
+        # (build_beam stores them so: two contiguous ranges, which the range kernel streams).
         self._split = None
         if self.coupled and self.bridge.size and not self.dyn.field.parallel:
-            self._split = bonds_touching(self.bonds.pairs, self.bridge, self.state.n)
+            self._split = tuple(as_range(p) for p in bonds_touching(self.bonds.pairs, self.bridge, self.state.n))
 
     def _load_rows(self, t: float) -> np.ndarray:
         """The (weighted) load on the loaded particles at time t, (k, 3) N (zero elsewhere)."""

@@ -91,11 +91,13 @@ def test_bridge_bonds_come_first(monkeypatch):
     plain.start(dt)
     first, rest = d._split
     m = d.bonds.m
-    assert first.size and rest.size
-    assert np.array_equal(first, np.arange(first.size)) and np.array_equal(rest, np.arange(first.size, m))
+    k = len(first)
+    assert k and len(rest)
+    assert first == range(0, k) and rest == range(k, m)  # contiguous: the range kernel's two passes
     touches = np.isin(d.bonds.pairs, d.bridge).any(axis=1)
-    assert touches[:first.size].all() and not touches[first.size:].any()
-    assert not np.array_equal(plain._split[0], np.arange(first.size))  # the packing's order interleaves them
+    assert touches[:k].all() and not touches[k:].any()
+    # the packing's order interleaves them: index arrays for the subset kernel
+    assert isinstance(plain._split[0], np.ndarray) and not np.array_equal(plain._split[0], np.arange(k))
     ka = np.lexsort((d.bonds.pairs[:, 1], d.bonds.pairs[:, 0]))
     kb = np.lexsort((plain.bonds.pairs[:, 1], plain.bonds.pairs[:, 0]))
     assert np.array_equal(d.bonds.pairs[ka], plain.bonds.pairs[kb])

@@ -269,7 +269,7 @@ def test_split_step_gives_the_bridge_velocities_first_and_the_same_step(scaled):
     """predict_begin / predict_end (the coupled DEM's split step) against predict: the bridge rows' v*
     returned early are exactly predict's (all their bonds are in the first part), and the state after
     predict_end equals predict's to round-off; correct_rows equals correct with the full g."""
-    from dem_solver.bonds import bond_forces, bond_forces_subset, bonds_touching
+    from dem_solver.bonds import as_range, bond_forces, bond_forces_range, bond_forces_subset, bonds_touching
 
     rng = np.random.default_rng(11)
     st_a, bonds = cluster(rng, (5, 3, 2))
@@ -295,6 +295,26 @@ def test_split_step_gives_the_bridge_velocities_first_and_the_same_step(scaled):
     bond_forces_subset(st_a.x, st_a.q, *args, np.arange(bonds.m, dtype=np.int64), f2, t2)
     np.testing.assert_array_equal(f1, f2)
     np.testing.assert_array_equal(t1, t2)
+    # and so is the range kernel, over all bonds at once or over two ranges of them
+    f3, t3 = np.zeros((n, 3)), np.zeros((n, 3))
+    bond_forces_range(st_a.x, st_a.q, *args, 0, bonds.m, f3, t3)
+    np.testing.assert_array_equal(f1, f3)
+    np.testing.assert_array_equal(t1, t3)
+    f3[:], t3[:] = 0.0, 0.0
+    cut = bonds.m // 3
+    dyn_a.field.add_forces(st_a.x, st_a.q, range(0, cut), f3, t3)
+    dyn_a.field.add_forces(st_a.x, st_a.q, range(cut, bonds.m), f3, t3)
+    f2[:], t2[:] = 0.0, 0.0
+    dyn_a.field.add_forces(st_a.x, st_a.q, np.arange(cut), f2, t2)
+    dyn_a.field.add_forces(st_a.x, st_a.q, np.arange(cut, bonds.m), f2, t2)
+    np.testing.assert_array_equal(f2, f3)  # same bonds in the same order: bit for bit
+    np.testing.assert_array_equal(t2, t3)
+    assert as_range(np.arange(cut, bonds.m)) == range(cut, bonds.m)
+    gap = np.array([0, 2, 3], dtype=np.int64)
+    assert as_range(gap) is gap  # not contiguous: stays an index array
+    for bad in (range(0, bonds.m + 1), range(-1, 3), range(0, bonds.m, 2)):  # the kernel does not check
+        with pytest.raises(ValueError, match="bond range"):
+            dyn_a.field.add_forces(st_a.x, st_a.q, bad, f3, t3)
     dt = 0.3 * dem.critical_time_step(st_a, bonds)
     for k in range(6):
         g = np.zeros((n, 3))
