@@ -121,7 +121,7 @@ def test_free_vibration_conserves_energy():
     scene = load_scene("validation-initial-velocity", SMALL + ["time.duration=150us", "bc.clamped=[]"])
     run = run_local(scene, {"dem": build_beam(scene)})
     e = run.series("dem", "energy/kinetic") + run.series("dem", "energy/internal")
-    # the slow drift (mean of the last tenth against the first tenth) below the 0.5 %;
+    # the slow drift (mean of the last tenth against the first tenth) below the project's 0.5 %;
     # the instantaneous value oscillates by O((omega dt)^2) around it
     k = max(1, e.size // 10)
     assert abs(e[-k:].mean() / e[:k].mean() - 1) < 5e-3

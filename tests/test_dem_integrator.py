@@ -64,7 +64,7 @@ def test_energy_conservation_and_second_order():
     e = run(st, bonds, 0.5 * dtc, 2000) / e0 - 1.0
     w = 200                                  # ~ 100 periods of the fastest modes: averages out the fluctuation
     drift = e[-w:].mean() - e[:w].mean()
-    assert abs(drift) < 5e-3                # the DEM issue's bound (measured 1e-4)
+    assert abs(drift) < 5e-3                # the project's DEM bound (measured 1e-4)
     # the measured (not the shadow) Verlet energy fluctuates: (omega dt / 2)^2 / (1 - (omega dt / 2)^2)
     # = 1/3 of a top mode's energy at omega dt = 1, spread over all modes (measured 8 %)
     fluct = np.abs(e).max()

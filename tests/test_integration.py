@@ -63,9 +63,9 @@ def test_default_scene_is_the_coupled_paper_beam(tmp_path):
     # correction); 4 % keeps a margin for other
     # packings and still fails a coupling that loses or adds stiffness (the paper's coupled runs were ~5 % off)
     assert s["u_mean"] == pytest.approx(s["theory_u_mean"], rel=0.04)
-    assert s["f0"] == pytest.approx(s["theory_f0"], rel=0.01)  # measured +0.27 %; the issue's 1 %
+    assert s["f0"] == pytest.approx(s["theory_f0"], rel=0.01)  # measured +0.27 %; the project's 1 %
     assert s["max_constraint_residual"] < 1e-10  # m/s, round-off on ~25 m/s velocities
-    assert s["energy_drift"] < 0.01  # the issue's 1 % bound for the coupled beam
+    assert s["energy_drift"] < 0.01  # the project's 1 % bound for the coupled beam
     assert (run / "report" / "free_end.png").exists()
     assert "interface + messaging" in out.stdout  # the per-process time split is printed
 
@@ -77,7 +77,7 @@ def test_packet_scene_end_to_end(tmp_path):
     for name in ("run.h5", "dem.h5", "cnem.h5", "interface.h5", "scene.toml", "logs/dem.log"):
         assert (run / name).exists(), name
     s = summary(run)
-    assert s["reflected_energy_fraction"] < 0.01  # cubic weights, k h_C = 0.5: issue bound
+    assert s["reflected_energy_fraction"] < 0.01  # cubic weights, k h_C = 0.5: the project's bound
     assert abs(s["reflected_energy_fraction"] + s["transmitted_energy_fraction"] + s["trapped_energy_fraction"]
                - 1.0) < 0.01  # energy balance
     assert s["energy_drift"] < 0.01
@@ -154,7 +154,7 @@ def test_killing_a_participant_stops_everything(tmp_path, victim):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode != 0
-    assert elapsed < 10.0, f"launcher took {elapsed:.1f} s to stop"  # the issue's bound
+    assert elapsed < 10.0, f"launcher took {elapsed:.1f} s to stop"  # the project's bound
     assert f"participant '{victim}' failed" in err
     time.sleep(0.5)
     assert processes_of(run) == {}, "a participant outlived the run"

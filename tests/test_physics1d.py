@@ -64,7 +64,7 @@ def test_chain_dispersion(scene_factory, j):
     omega_semi, omega_num, dt = _measure_omega(chain, mode)
     c = scene.material.bar_speed
     theory = 2 * c / r * abs(math.sin(k * r / 2))  # eq. (7) with C/m = c^2/r^2 (eq. 11)
-    # 1 % is the issue's bound; the measurement itself is good to ~1e-4 (20 periods, linear zero crossings)
+    # 1 % is the project's bound; the measurement itself is good to ~1e-4 (20 periods, linear zero crossings)
     assert omega_semi == pytest.approx(theory, rel=1e-2)
     # the time-discrete relation, eq. (22): sin(omega dt / 2) = sqrt(C/m) dt sin(k r / 2)
     assert omega_num == pytest.approx(2 / dt * math.asin(dt / 2 * theory), rel=1e-3)
@@ -120,7 +120,7 @@ def test_group_velocity(scene_factory, model, k_spacing):
     vg_semi = c * math.cos(k * spacing / 2)  # eqs. (17), (18)
     # with central differences (eqs. 22-24), d omega / dk = v_gr,semi / cos(omega dt / 2)
     vg_discrete = vg_semi / math.sqrt(1 - (dt / 2 * omega_semi) ** 2)
-    assert speed == pytest.approx(vg_discrete, rel=1e-3)  # measured 3e-5; the issue's bound is 1 %
+    assert speed == pytest.approx(vg_discrete, rel=1e-3)  # measured 3e-5; the project's bound is 1 %
 
 
 # ------------------------------------------------------------------ coupling operators
@@ -180,7 +180,7 @@ def _run(scene):
 def test_continuous_weights_transmit_low_frequencies(scene_factory, weight, kh):
     run = _run(scene_factory(coupling__weight=weight, load__kh=kh))
     R, T, trapped, total = _energy_fractions(run)
-    assert R < 0.01  # issue bound: < 1 % reflected for k h_C <= 0.5
+    assert R < 0.01  # the project's bound: < 1 % reflected for k h_C <= 0.5
     assert abs(total - 1.0) < 0.01  # no external work: energy conserved within 1 %
     assert abs(R + T + trapped - total) < 1e-12
     assert max(run.residual) < 1e-10  # the velocity constraint holds to round-off every step

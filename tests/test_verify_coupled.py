@@ -16,7 +16,7 @@ the scenes; the paper's own 5 mm, coarser than its CNEM, with BDCOUPLE_VERIFY_HB
 The CNEM of the coupled and full-CNEM runs has h_C = BDCOUPLE_VERIFY_HC (default 3 mm, where the
 full CNEM is within 0.2 % of Timoshenko's beam in bending; the scenes' 4 mm is 3.4 % stiff).
 
-Why the issue's goal (coupled history within 2 % of the own full DEM) is not asserted: the coupled
+Why the project's goal (coupled history within 2 % of the own full DEM) is not asserted: the coupled
 beam is 80 % continuum, and one full DEM's f0 differs from the continuum's by ~1 % at R = 1 mm
 (packing to packing: tension f0 -0.8 to -2.3 % over seeds 0-3), which accumulates phase over the
 three periods compared; test_coupled_within_the_full_dem_seed_scatter compares the coupled
@@ -277,7 +277,7 @@ GOAL_MET = all(parse_quantity(v, "length") <= bound * (1 + 1e-9) for v, bound in
                           "the f0-aligned column; at 0.4 mm, h_C = 2.5 mm torsion (2.61 %) and the initial-velocity beam "
                           "(2.59 %) miss it by the coarser continuum's", strict=False)
 def test_rel_l2_goal_against_own_full_dem():
-    """The issue's goal: coupled free-end history within 2 % (rel L2) of the own full-DEM one."""
+    """The project's goal: coupled free-end history within 2 % (rel L2) of the own full-DEM one."""
     if not ROWS:
         pytest.skip("no beam ran in this session")
     worst = max(r["rel_l2_dem"] for rows in ROWS.values() for r in rows if r["model"] == "coupled")
@@ -288,7 +288,7 @@ def test_rel_l2_goal_against_own_full_dem():
                           "3 mm and +2.33 % at 0.6 mm, 2.5 mm (every f0 within 0.5 %); with h_B = h_C (the default) "
                           "at 0.6 mm all four beams meet the goals (torsion +1.45 %); see the README", strict=False)
 def test_theory_goals_coupled():
-    """The issue's goals: coupled means within 2 % and f0 within 1 % of theory (Timoshenko's beam for
+    """The project's goals: coupled means within 2 % and f0 within 1 % of theory (Timoshenko's beam for
     bending: Euler-Bernoulli's is 2 % off for a 3D cylinder of L/D = 5)."""
     if not ROWS:
         pytest.skip("no beam ran in this session")

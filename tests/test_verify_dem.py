@@ -1,7 +1,7 @@
 """Full-DEM verification runs (`bdcouple verify dem`): the beams against theory and the paper's DEM column.
 
-Long runs, marked slow. They print the table and assert the goals of the
-DEM issue (validation beams: means within 3 %, f0 within 2 %; paper beam:
+Long runs, marked slow. They print the table and assert the DEM's goals
+(validation beams: means within 3 %, f0 within 2 %; paper beam:
 U_mean within 2 %, f0 within 1 %). The particle size is chosen so the runs
 fit a 2-core, 24 GiB machine (env BDCOUPLE_VERIFY_RADIUS overrides it).
 """
@@ -81,7 +81,7 @@ def test_validation_beam_dem(name):
 
 
 def assert_dem_goals(r: dict) -> None:
-    """The DEM issue's goals, means within 3 % and f0 within 2 % of theory. For bending at L/D = 5
+    """The project's DEM goals, means within 3 % and f0 within 2 % of theory. For bending at L/D = 5
     the theory is Timoshenko's beam (Euler-Bernoulli's, in the table's error column, is 2.0 % too
     stiff and 2.05 % too high for a 3D cylinder this stubby)."""
     u_err, f0_err = (r["timo_u_err"], r["timo_f0_err"]) if "timo_u_err" in r else (r["u_err"], r["f0_err"])
@@ -91,7 +91,7 @@ def assert_dem_goals(r: dict) -> None:
 def test_paper_beam_dem():
     r = measure("paper-beam", os.environ.get("BDCOUPLE_VERIFY_PAPER_RADIUS", "0.05mm"))
     print("\n" + table([r]))
-    # the DEM issue's goals (VALIDATION.md Table 4): U_mean 2 %, f0 1 %, f1 1.5 %, f2 2 %
+    # the project's DEM goals (VALIDATION.md Table 4): U_mean 2 %, f0 1 %, f1 1.5 %, f2 2 %
     assert abs(r["u_err"]) < 0.02 and abs(r["f0_err"]) < 0.01, r
     assert abs(r["f1_err"]) < 0.015 and abs(r["f2_err"]) < 0.02, r
 

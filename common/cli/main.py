@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     cb = sub.add_parser("calibrate", help="fit the DEM beam-bond micro parameters (E_mu, r_mu) to a macroscopic E, nu")
     cb.add_argument("--E", required=True, help="target Young's modulus, e.g. 72.5GPa")
     cb.add_argument("--nu", required=True, type=float, help="target Poisson ratio")
-    cb.add_argument("--particles", type=int, default=10000, help="particles per tension sample (>= 10^4 for the issue's bound)")
+    cb.add_argument("--particles", type=int, default=10000, help="particles per tension sample (>= 10^4 for the project's bound)")
     cb.add_argument("--samples", type=int, default=3, help="packings whose mean response is fitted")
     cb.add_argument("--nu-mu", type=float, default=0.3, help="beam-bond Poisson ratio")
     cb.add_argument("--seed", type=int, default=0)

@@ -838,7 +838,7 @@ def _time_split(run: dict) -> dict | None:
     time from publishing to holding the correction).  The slower solver
     waits for no one, so for a coupled run ``coupling_overhead_fraction`` =
     min over the solvers of exchange / loop is the share of the coupled step
-    still spent waiting for the interface and the messages (the issue's 15 %
+    still spent waiting for the interface and the messages (the project's 15 %
     budget; the round trip itself is longer where an overlap hides it), and
     ``interface_solve_fraction`` the interface's solve time over its loop.
     None when no process file carries the attributes (older runs).
