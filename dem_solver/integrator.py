@@ -266,7 +266,7 @@ def predict(state: ParticleState, dyn: Dynamics, dt: float, energy: np.ndarray |
     return _finish_step(state, dyn, dt)
 
 
-def predict_begin(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarray, first: np.ndarray,
+def predict_begin(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarray, first: np.ndarray | range,
                   energy: np.ndarray | None = None) -> np.ndarray:
     """The split step's first part: steps 1-3 for the particles ``rows`` only; returns their v* (k, 3).
 
@@ -292,7 +292,7 @@ def predict_begin(state: ParticleState, dyn: Dynamics, dt: float, rows: np.ndarr
     return out
 
 
-def predict_end(state: ParticleState, dyn: Dynamics, dt: float, rest: np.ndarray,
+def predict_end(state: ParticleState, dyn: Dynamics, dt: float, rest: np.ndarray | range,
                 energy: np.ndarray | None = None) -> np.ndarray:
     """The split step's second part: the forces of the bonds ``rest``, loads and the final half-kick.
 

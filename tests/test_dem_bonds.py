@@ -93,6 +93,13 @@ def test_kernel_matches_reference(parallel):
         assert np.max(np.abs(tb - tbr)) <= 1e-12 * np.max(np.abs(tbr))
         u, ur = field.energy(x, q), bond_energy_reference(x, q, b, w)
         np.testing.assert_allclose(u, ur, rtol=1e-12, atol=1e-12 * ur.max())
+        if not parallel:  # the split step's range kernel, over two ranges of the bonds
+            fs, ts = np.zeros_like(f), np.zeros_like(t)
+            cut = b.m // 2
+            field.add_forces(x, q, range(0, cut), fs, ts)
+            field.add_forces(x, q, range(cut, b.m), fs, ts)
+            assert np.max(np.abs(fs - fr)) <= 1e-12 * np.max(np.abs(fr))
+            assert np.max(np.abs(ts - tr)) <= 1e-12 * np.max(np.abs(tr))
 
 
 # ---------------------------------------------------------------------- rigid motions
