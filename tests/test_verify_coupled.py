@@ -267,9 +267,11 @@ def test_validation_table_written():
     assert text.count("| coupled |") == len(ROWS)
 
 
-# the goal is met by all four beams at R = 0.4 mm with h_B = h_C = 2 mm (README): a plain test at that size and
-# finer, an xfail one (reported in the table) at the coarser, faster defaults
-GOAL_MET = all(parse_quantity(v, "length") <= bound * (1 + 1e-9) for v, bound in ((RADIUS, 0.4e-3), (HC, 2e-3), (HB, 2e-3)))
+# the goal is met by all four beams at R = 0.4 mm with h_B = h_C = 2 mm and the 3 R lead (README): a plain test
+# at that size and finer (and a lead at least as long), an xfail one (reported in the table) at the coarser,
+# faster defaults
+GOAL_MET = LEAD_RADII >= 3.0 and all(parse_quantity(v, "length") <= bound * (1 + 1e-9)
+                                     for v, bound in ((RADIUS, 0.4e-3), (HC, 2e-3), (HB, 2e-3)))
 
 
 @pytest.mark.xfail(not GOAL_MET, reason="the full DEM's own f0 differs from the continuum's by ~1 % at R = 1 mm (-0.95 "
