@@ -419,13 +419,13 @@ class BondForceField:
         if isinstance(idx, range):
             if idx.step != 1 or not 0 <= idx.start <= idx.stop <= self.bonds.m:
                 raise ValueError(f"a bond range must be of step 1 within [0, {self.bonds.m}], not {idx}")
-        if isinstance(idx, range) and energy is None:
-            bond_forces_range(x, q, *self._args, idx.start, idx.stop, f_out, t_out)
-        elif energy is None:
+            if energy is None:
+                bond_forces_range(x, q, *self._args, idx.start, idx.stop, f_out, t_out)
+                return
+            idx = self.all_bonds[idx.start:idx.stop]  # a recorded step: the energies' kernel takes indices
+        if energy is None:
             bond_forces_subset(x, q, *self._args, idx, f_out, t_out)
         else:
-            if isinstance(idx, range):  # a recorded step: the energies' kernel takes indices
-                idx = np.arange(idx.start, idx.stop, dtype=np.int64)
             bond_forces_energy_subset(x, q, *self._args, idx, f_out, t_out, energy)
 
     @property

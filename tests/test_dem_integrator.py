@@ -309,6 +309,15 @@ def test_split_step_gives_the_bridge_velocities_first_and_the_same_step(scaled):
     dyn_a.field.add_forces(st_a.x, st_a.q, np.arange(cut, bonds.m), f2, t2)
     np.testing.assert_array_equal(f2, f3)  # same bonds in the same order: bit for bit
     np.testing.assert_array_equal(t2, t3)
+    # a recorded step (energies) with ranges takes the index kernel: the same forces, and the energies
+    u3, u2 = np.zeros(bonds.m), np.zeros(bonds.m)
+    f3[:], t3[:], f2[:], t2[:] = 0.0, 0.0, 0.0, 0.0
+    dyn_a.field.add_forces(st_a.x, st_a.q, range(0, cut), f3, t3, u3)
+    dyn_a.field.add_forces(st_a.x, st_a.q, range(cut, bonds.m), f3, t3, u3)
+    dyn_a.field.add_forces(st_a.x, st_a.q, np.arange(bonds.m), f2, t2, u2)
+    np.testing.assert_array_equal(f1, f3)  # one accumulation order per particle as bond_forces: bit for bit
+    np.testing.assert_array_equal(u2, u3)
+    assert np.all(u3 > 0)  # every bond strained (kick above): each energy was written
     assert as_range(np.arange(cut, bonds.m)) == range(cut, bonds.m)
     gap = np.array([0, 2, 3], dtype=np.int64)
     assert as_range(gap) is gap  # not contiguous: stays an index array
