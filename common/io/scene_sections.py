@@ -131,10 +131,23 @@ class Regions:
     centres reach the zone's face x = dem_start (a packing's centres stop ~R inside its own end
     face, and the coupler shrinks the zone to the particles' hull); the particles in the lead
     carry the weight eps and are not constrained. ``"auto"``: three mean radii
-    (:data:`common.numerics.coupling_rules.DEM_LEAD_RADII`), resolved when the scene is read."""
+    (:data:`common.numerics.coupling_rules.DEM_LEAD_RADII`), resolved when the scene is read.
+
+    ``dem`` (coupled): ``given`` (``dem_start`` as written) or ``auto``: before the run a full-CNEM
+    pre-run of the scene records per node the peak of the failure criterion's continuum equivalent
+    (largest principal stress; ``hydrostatic``: the mean stress), and the DEM goes wherever it exceeds
+    ``auto_threshold`` times ``material.tensile_strength``, widened by max(5 particle diameters, the P
+    wave's travel in the shortest load time), with the bridging zone outside
+    (:mod:`common.numerics.auto_region`); nothing over it: the run is a full CNEM, no room for a zone:
+    a full DEM. ``auto_threshold`` 0.5: the DEM's first bond fails at 69 % of its calibrated strength
+    (docs/validation.md 9.1), half leaves a further 1.4 for the bonds' scatter about the continuum's
+    stress. ``auto_record``: written by the resolver, the pre-run's record (left empty in a file)."""
 
     dem_start: float = 0.01  # m
     dem_lead: float = 0.0  # m
+    dem: str = "given"
+    auto_threshold: float = 0.5
+    auto_record: str = ""
 
 
 @dataclass(frozen=True)

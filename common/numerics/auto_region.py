@@ -1,0 +1,188 @@
+"""``regions.dem = "auto"``: where the particles must be, from a continuum pre-run (SI in, SI out).
+
+A full-CNEM run of the scene records, per node, the peak over the run of the DEM failure
+criterion's continuum equivalent, as a fraction of its value at the tensile strength in uniaxial
+tension (the test the DEM's strength is calibrated by, ``dem_solver.strength``):
+
+* ``beam_stress`` (and an elastic scene with a ``material.tensile_strength``): the largest
+  principal stress over sigma_t;
+* ``hydrostatic``: the mean stress tr(sigma) / 3 over its uniaxial value sigma_t / 3.
+
+The stress is the node's SCNI-smoothed strain times the material's isotropic stiffness,
+sigma = lambda tr(eps) I + 2 mu eps (:func:`stress`). Along x the criterion profile is the
+largest node value of each node layer (:func:`layer_profile`); the DEM region is every interval
+where the profile, linearly interpolated between layers, exceeds ``threshold`` (exact crossings,
+:func:`exceeding_intervals`), each widened on both sides by the margin (:func:`margin`):
+
+    margin = max(MARGIN_DIAMETERS particle diameters, c_P t_load),
+
+t_load the scene's shortest load time (a pulse's rise or decay, a step's rise; none: 0) and c_P
+the P-wave speed, the fastest wave: a front smeared over t_load moves the place where it first
+reaches the threshold by up to c_P t_load between the continuum and the DEM, and five diameters
+keep a crack's first bonds (one particle's bonds span two diameters) and their neighbours'
+redistribution off the region's faces. Widened intervals closer than two bridging zones are merged
+(two zones and the pure CNEM between them would cost more than the particles they spare).
+
+Why ``threshold`` = :data:`DEFAULT_THRESHOLD` = 0.5: in the strength calibration the first bond
+fails at 69 % of the specimen's peak stress (docs/validation.md section 9.1) and the 3D bar's
+free face overshoots the 1D stress by 6-8 % (section 9.2); the DEM's bonds carry the continuum's
+stress with a local scatter the smoothed nodal stress does not have. At half the strength a bond
+breaking below 69 % of it still lies in the region with a further factor 1.4 for that scatter.
+
+The bridging zones lie outside the regions (a crack must not enter one: ``coupling.on_crack_in_zone``).
+Today's coupling has one DEM region reaching the end x = length (``regions.dem_start``):
+:func:`layout` places it from the lowest region's start, minus the zone, to the end, and says
+what that costs over the regions themselves.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+DEFAULT_THRESHOLD = 0.5
+MARGIN_DIAMETERS = 5.0
+CRITERIA = ("principal", "hydrostatic")
+
+
+def criterion_kind(failure: str) -> str:
+    """The continuum equivalent of a ``dem.failure`` mode: ``hydrostatic`` or ``principal``."""
+    return "hydrostatic" if failure == "hydrostatic" else "principal"
+
+
+def stress(grad: np.ndarray, lam: float, mu: float) -> np.ndarray:
+    """Cauchy stress (n, 3, 3) Pa from displacement gradients (n, 3, 3) [c, alpha, i] = du_alpha/dx_i."""
+    g = np.asarray(grad, float)
+    eps = 0.5 * (g + np.transpose(g, (0, 2, 1)))
+    tr = np.trace(eps, axis1=1, axis2=2)
+    return lam * tr[:, None, None] * np.eye(3) + 2.0 * mu * eps
+
+
+def criterion_ratio(sigma: np.ndarray, kind: str, tensile_strength: float) -> np.ndarray:
+    """The criterion (n,) of stresses (n, 3, 3) Pa as a fraction of its value at ``tensile_strength`` (Pa)
+    in uniaxial tension: sigma_1 / sigma_t (``principal``), tr(sigma) / sigma_t (``hydrostatic``)."""
+    if kind not in CRITERIA:
+        raise ValueError(f"criterion must be one of {CRITERIA}, got {kind!r}")
+    if not tensile_strength > 0:
+        raise ValueError(f"the tensile strength must be > 0, got {tensile_strength!r}")
+    s = np.asarray(sigma, float)
+    if kind == "hydrostatic":
+        return np.trace(s, axis1=1, axis2=2) / tensile_strength
+    return np.linalg.eigvalsh(0.5 * (s + np.transpose(s, (0, 2, 1))))[:, -1] / tensile_strength
+
+
+def layer_ids(x: np.ndarray, gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Node layers along x: runs of sorted x whose neighbours are within ``gap`` (m); each node's layer
+    index (n,) and the layers' mean x (nl,), m."""
+    x = np.asarray(x, float)
+    order = np.argsort(x, kind="stable")
+    new = np.concatenate([[0], (np.diff(x[order]) > gap).astype(np.int64)])
+    ids = np.empty(x.size, np.int64)
+    ids[order] = np.cumsum(new)
+    nl = int(ids.max()) + 1 if x.size else 0
+    return ids, np.bincount(ids, x, nl) / np.bincount(ids, minlength=nl)
+
+
+def layer_profile(x: np.ndarray, value: np.ndarray, gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """The largest ``value`` of each node layer along x: layers are runs of sorted x whose neighbours are
+    within ``gap`` (m); returns their mean x (m) and the peak, both (nl,)."""
+    x, value = np.asarray(x, float), np.asarray(value, float)
+    order = np.argsort(x, kind="stable")
+    xs, vs = x[order], value[order]
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(xs) > gap) + 1])
+    return np.add.reduceat(xs, starts) / np.diff(np.append(starts, xs.size)), np.maximum.reduceat(vs, starts)
+
+
+def exceeding_intervals(xs: np.ndarray, peak: np.ndarray, threshold: float) -> list[tuple[float, float]]:
+    """Intervals [a, b] of x where the piecewise-linear profile (xs increasing, m) exceeds ``threshold``,
+    ends at the exact crossings (a layer over the threshold at the body's first or last layer: that x)."""
+    xs, p = np.asarray(xs, float), np.asarray(peak, float)
+    over = p > threshold
+    out = []
+    i, n = 0, xs.size
+    while i < n:
+        if not over[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and over[j + 1]:
+            j += 1
+
+        def cross(k0, k1):   # the threshold's crossing between layers k0 (below) and k1 (over) or the reverse
+            return float(xs[k0] + (threshold - p[k0]) * (xs[k1] - xs[k0]) / (p[k1] - p[k0]))
+
+        a = float(xs[i]) if i == 0 else cross(i - 1, i)
+        b = float(xs[j]) if j == n - 1 else cross(j, j + 1)
+        out.append((a, b))
+        i = j + 1
+    return out
+
+
+def margin(mean_radius: float, c_p: float, load_time: float) -> tuple[float, str]:
+    """The region's margin (m) and why: MARGIN_DIAMETERS particle diameters or the distance c_P t_load."""
+    dia = MARGIN_DIAMETERS * 2.0 * mean_radius
+    wave = c_p * max(load_time, 0.0)
+    if wave > dia:
+        return wave, f"c_P t_load = {c_p:.4g} m/s x {load_time * 1e6:.4g} us (the shortest load time)"
+    return dia, f"{MARGIN_DIAMETERS:g} particle diameters (2 R = {2e3 * mean_radius:.4g} mm)"
+
+
+def widen_and_merge(intervals, widen: float, length: float, min_gap: float) -> list[tuple[float, float]]:
+    """Each interval widened by ``widen`` both sides and clipped to [0, length]; neighbours whose gap is
+    below ``min_gap`` merged (m)."""
+    wide = sorted((max(0.0, a - widen), min(length, b + widen)) for a, b in intervals)
+    out: list[list[float]] = []
+    for a, b in wide:
+        if out and a - out[-1][1] < min_gap:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return [(a, b) for a, b in out]
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The DEM placement for today's coupling (one DEM region reaching x = length).
+
+    ``model``: ``cnem`` (nothing exceeds: no DEM), ``dem`` (the region leaves no room for a zone and a
+    pure CNEM part: the whole body) or ``coupled`` with ``dem_start`` (m, the zone [dem_start,
+    dem_start + L_B] wholly below the regions); ``dem_span`` the DEM's pure part [dem_start + L_B,
+    length]; ``regions`` the regions the criterion asks for; ``notes`` what the layout gave up."""
+
+    model: str
+    dem_start: float | None
+    dem_span: tuple[float, float] | None
+    regions: list
+    notes: list = field(default_factory=list)
+
+    @property
+    def dem_fraction(self) -> float | None:
+        """Length of the DEM's pure part over the regions' (>= 1; None without regions)."""
+        need = sum(b - a for a, b in self.regions)
+        if not need or self.dem_span is None:
+            return None
+        return (self.dem_span[1] - self.dem_span[0]) / need
+
+
+def layout(regions, length: float, L_B: float, min_cnem: float, dem_lead: float = 0.0) -> Layout:
+    """Place today's single DEM region [dem_start, length] over ``regions`` (m): the zone [dem_start,
+    dem_start + L_B] ends where the lowest region starts; a dem_start below ``min_cnem`` (the pure CNEM
+    part the coupling needs, 2 h_C) or ``dem_lead`` leaves no continuum: the whole body is DEM."""
+    regions = sorted((float(a), float(b)) for a, b in regions)
+    if not regions:
+        return Layout("cnem", None, None, [], ["no part of the body exceeds the threshold: no DEM"])
+    notes = []
+    lo = regions[0][0]
+    start = lo - L_B
+    if len(regions) > 1 or regions[-1][1] < length:
+        skipped = [(b, a2) for (_, b), (a2, _) in zip(regions, regions[1:] + [(length, length)]) if a2 > b]
+        if skipped:
+            notes.append("one DEM region to the end x = length (the coupling has one zone today): the particles also "
+                         "fill " + ", ".join(f"[{a * 1e3:.4g}, {b * 1e3:.4g}] mm" for a, b in skipped)
+                         + " that the criterion leaves to the continuum")
+    if start < max(min_cnem, dem_lead * (1 + 1e-9)):
+        notes.append(f"the region starts at {lo * 1e3:.4g} mm: a zone of {L_B * 1e3:.4g} mm and a pure CNEM part of "
+                     f"{min_cnem * 1e3:.4g} mm do not fit below it; the whole body is DEM")
+        return Layout("dem", None, (0.0, length), regions, notes)
+    return Layout("coupled", start, (start + L_B, length), regions, notes)
