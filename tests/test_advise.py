@@ -157,3 +157,34 @@ def test_detached_particles_found():
     assert detached_particles(_D()) == [3, 4]      # the pair 3-4 is not bonded to the body 0-1-2
     _B.pairs = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
     assert detached_particles(_D()) == []
+
+
+def test_advise_regions_no_dem_needed_on_the_elastic_beam(tmp_path, monkeypatch):
+    """The validation tension beam with silica's 50 MPa: the pre-run (~2 s) finds the criterion far under half of
+    it, and the advisor says the continuum alone answers the scene, with the cost model's ratio."""
+    from common.numerics.cost import estimate
+
+    monkeypatch.setenv("BDCOUPLE_CACHE", str(tmp_path))
+    adv = advise("validation-tension", ["material.tensile_strength=50MPa"], coupling=False)
+    reg = adv.regions
+    assert reg["model"] == "cnem"
+    # 1000 N on the 314 mm^2 section is 3.2 MPa (6.4 % of 50 MPa); the step's dynamic overshoot (x2) and the
+    # clamp's stress concentration keep it within a factor 5 of that, far under the threshold of 50 %
+    peak = reg["choice"].peak
+    assert 1000.0 / (math.pi * 0.01**2) / 50e6 < peak < 5 * 1000.0 / (math.pi * 0.01**2) / 50e6
+    text = adv.text()
+    assert f"peaks at {100 * peak:.3g} % of the strength: the continuum alone answers this scene" in text
+    s_dem = load_scene("validation-tension", ["model=dem", "material.tensile_strength=50MPa"])
+    s_cnem = load_scene("validation-tension", ["model=cnem", "material.tensile_strength=50MPa"])
+    ratio = estimate(s_dem).wall_s / estimate(s_cnem).wall_s
+    assert ratio > 1 and f"run `--set model=cnem`, {ratio:.3g} times cheaper than the full DEM" in text
+    assert "coupling parameters" not in text                    # coupling = False: no engine built
+
+
+def test_advise_regions_without_a_strength():
+    # nothing can break (no strength, dem.failure = none): no pre-run, no DEM needed, the same cost line
+    reg = advise("validation-tension", SMALL, coupling=False).regions
+    assert reg["model"] == "cnem" and "choice" not in reg and "nothing in this scene can break" in reg["lines"][0]
+    w, c = reg["wall_dem"], reg["wall_cnem"]    # R = 2 mm: the cost model finds this DEM the cheaper one
+    assert (f"{w / c:.3g} times cheaper than the full DEM" if w >= c else f"{c / w:.3g} times dearer than the full DEM") \
+        in reg["lines"][0]

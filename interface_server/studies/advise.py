@@ -19,6 +19,14 @@ geometric half step towards h_C (inward) or h_D (outward), within L_B / 2, and t
 repeated; the advisor recommends whichever h_B left the smaller relative L2 deviation from the
 reference, as a ``--set`` line.
 
+Before the coupling parameters, the advisor says where the DEM must be (:func:`advise_regions`):
+for a scene with ``material.tensile_strength`` the full-CNEM pre-run of ``regions.dem = "auto"``
+(:mod:`interface_server.auto_region`) gives the regions, the particles they need and the cost of the
+coupled run against the full DEM and the full CNEM (:func:`common.numerics.cost.estimate`); when
+nothing reaches the threshold, or nothing in the scene can break (no strength, ``dem.failure =
+none``), it says the continuum alone answers the scene and how many times cheaper ``--set
+model=cnem`` is.
+
 The command line is :mod:`interface_server.studies.advise_command`.
 """
 from __future__ import annotations
@@ -55,6 +63,7 @@ class Advice:
     warnings: list = field(default_factory=list)
     check: dict | None = None
     lines: list = field(default_factory=list)
+    regions: dict | None = None        # advise_regions's findings
 
     def text(self) -> str:
         return "\n".join(self.lines) + "\n"
@@ -71,6 +80,80 @@ def _coupled_scene(name: str, overrides: list[str]) -> Scene:
 
 def _mm(v: float) -> str:
     return f"{v * 1e3:.4g} mm"
+
+
+def _wall(scene: Scene, overrides: list[str]) -> tuple[float, object]:
+    from common.numerics.cost import estimate
+
+    est = estimate(_reload(scene, overrides))
+    return est.wall_s, est
+
+
+def _times(other: float, this: float) -> str:
+    """"N times cheaper than" (other / this >= 1) or "N times dearer than"."""
+    return f"{other / this:.3g} times cheaper than" if other >= this else f"{this / other:.3g} times dearer than"
+
+
+def advise_regions(scene: Scene) -> dict:
+    """Where the DEM must be (module doc): ``lines`` to print and what they say (``model``: what the scene
+    needs, ``cnem``, ``coupled`` or ``dem``; the estimates' wall times, s; the choice when a pre-run ran)."""
+    from common.numerics.cost import format_duration as fd
+
+    out: dict = {"lines": []}
+    L = out["lines"]
+    w_dem, e_dem = _wall(scene, ["model=dem"])
+    w_cnem, e_cnem = _wall(scene, ["model=cnem"])
+    w_given, e_given = _wall(scene, [])
+    out.update(wall_dem=w_dem, wall_cnem=w_cnem, wall_given=w_given, particles_dem=e_dem.particles)
+    costs = (f"full DEM ~{fd(w_dem)} ({e_dem.particles:,} particles), full CNEM ~{fd(w_cnem)} "
+             f"({e_cnem.cnem_nodes:,} nodes), this coupled scene (DEM from {_mm(scene.regions.dem_start)}) "
+             f"~{fd(w_given)} ({e_given.particles:,} particles)")
+    cheaper = (f"run `--set model=cnem`, {_times(w_dem, w_cnem)} the full DEM "
+               f"({_times(w_given, w_cnem)} this coupled scene; the cost model's estimates)")
+    if scene.material.tensile_strength is None:
+        if scene.dem.failure == "none":
+            out["model"] = "cnem"
+            L.append("regions: nothing in this scene can break (dem.failure = none, no material.tensile_strength): "
+                     f"no DEM is needed, the continuum alone answers it; {cheaper}")
+        else:
+            out["model"] = None
+            L.append("regions: no material.tensile_strength, so no automatic region (its threshold is a fraction of "
+                     "it); give it to have one")
+        L.append(f"  estimates: {costs}")
+        return out
+    from interface_server.auto_region import choose
+
+    ch, path = choose(scene)
+    out.update(model=ch.model, choice=ch, record=str(path) if path else None)
+    pct = f"{100 * ch.peak:.3g} %"
+    L.append(f"regions (full-CNEM pre-run, {ch.prerun['nodes']:,} nodes, {ch.prerun['steps']:,} steps, "
+             f"{ch.prerun['wall_s']:.1f} s): the criterion ({ch.kind}) peaks at {pct} of the strength "
+             f"{scene.material.tensile_strength / 1e6:.4g} MPa at x = {_mm(ch.peak_x)}; threshold "
+             f"{100 * ch.threshold:.3g} %")
+    if ch.model == "cnem":
+        L.append(f"  the criterion peaks at {pct} of the strength: the continuum alone answers this scene; {cheaper}")
+        L.append(f"  estimates: {costs}")
+        return out
+    iv = ", ".join(f"[{_mm(a)}, {_mm(b)}]" for a, b in ch.intervals)
+    rg = ", ".join(f"[{_mm(a)}, {_mm(b)}]" for a, b in ch.regions)
+    L.append(f"  over the threshold on {iv}; with the margin {_mm(ch.margin)} ({ch.margin_reason}): DEM regions {rg}")
+    for note in ch.notes:
+        L.append(f"  {note}")
+    if ch.model == "dem":
+        L.append(f"  the DEM is needed everywhere: run the full DEM (`--set model=dem`, ~{fd(w_dem)}, "
+                 f"{e_dem.particles:,} particles); the coupled scene as given (~{fd(w_given)}) leaves part of the "
+                 f"region to the continuum")
+        out["wall_auto"] = w_dem
+        L.append(f"  estimates: {costs}")
+        return out
+    w_auto, e_auto = _wall(scene, [f"regions.dem_start={ch.dem_start!r}"])
+    out.update(wall_auto=w_auto, particles_auto=e_auto.particles, dem_start=ch.dem_start)
+    L.append(f"  regions.dem_start = {_mm(ch.dem_start)} (zone [{_mm(ch.dem_start)}, {_mm(ch.dem_start + ch.L_B)}]): "
+             f"{e_auto.particles:,} particles, ~{fd(w_auto)}: {_times(w_dem, w_auto)} the full DEM, "
+             f"{w_auto / w_cnem:.3g} times the full CNEM (which cannot break)")
+    L.append(f"  estimates: {costs}")
+    L.append(f"  scene lines: --set regions.dem=auto (or --set regions.dem_start=\"{ch.dem_start * 1e3:.4g} mm\")")
+    return out
 
 
 def explain_rules(scene: Scene) -> tuple[dict, list[str], list[str]]:
@@ -144,13 +227,21 @@ def detached_particles(dem) -> list[int]:
 
 
 def advise(name: str, overrides: list[str] | None = None, *, check: bool = False, reference: str = "cnem",
-           l_curve: bool = True) -> Advice:
-    """Resolve, explain, count and (``check``) test the coupling parameters of a scene."""
+           l_curve: bool = True, regions: bool = True, coupling: bool = True) -> Advice:
+    """Where the DEM must be (``regions``), then resolve, explain, count and (``check``) test the coupling
+    parameters of a scene (``coupling = False``: the regions alone, no engine built)."""
     from interface_server.coupling3d import cond_vs_l
 
     scene = _coupled_scene(name, overrides or [])
+    reg = advise_regions(scene) if regions else None
+    if reg and reg.get("dem_start") is not None and scene.regions.dem == "auto":
+        scene = _reload(scene, [f"regions.dem_start={reg['dem_start']!r}"])   # the coupling where the run puts it
     values, lines, warns = explain_rules(scene)
-    adv = Advice(scene, values, warnings=warns)
+    adv = Advice(scene, values, warnings=warns, regions=reg)
+    if reg:
+        adv.lines += reg["lines"]
+    if not coupling:
+        return adv
     adv.lines.append(f"coupling parameters for {scene.name} (h_D = mean radius {_mm(scene.dem.mean_radius)}, "
                      f"h_C = {_mm(scene.cnem.h)}, zone [{_mm(scene.bridge[0])}, {_mm(scene.bridge[1])}]):")
     adv.lines += ["  " + s for s in lines]
