@@ -2,7 +2,10 @@
 
 Cylinder of length L and diameter D = 2 R along x in [x0, x0 + L], spacing h:
 
-- layers at x_k = x0 + k L / n_x, n_x = max(1, round(L / h)) (the end faces are layers 0 and n_x);
+- layers at x_k = x0 + k L / n_x, n_x = max(1, ceil(L / h)) (the end faces are layers 0 and n_x):
+  the layers are at most h apart, so a subdomain's layers are never coarser than the full body's at
+  the same h (``layers="round"``, n_x = round(L / h), is kept for the mediator, whose spacing h_B
+  is the coupling's own parameter; docs/bending.md shows why round() was a defect for the CNEM);
 - in every layer a node on the axis and n_r = max(1, round(R / h)) concentric rings of radii
   r_j = j R / n_r, ring j holding m_j = max(3, round(2 pi r_j / h)) equally spaced nodes;
   odd layers are turned by half a ring spacing (pi / m_j);
@@ -41,6 +44,14 @@ from common.numerics.nn3d import jitter_nodes
 log = logging.getLogger(__name__)
 
 SURFACES = ("volume", "inscribed")
+LAYER_RULES = ("ceil", "round")
+
+
+def layer_count(length: float, h: float, rule: str = "ceil") -> int:
+    """Layer intervals of a length at spacing h: ceil (at most h apart; a relative 1e-9 slack so that
+    an exact multiple is not pushed up by round-off) or round (nearest to h)."""
+    q = length / h
+    return int(math.ceil(q - 1e-9)) if rule == "ceil" else int(round(q))
 
 
 @dataclass(frozen=True)
@@ -83,7 +94,7 @@ def _ring_counts(R: float, h: float) -> tuple[int, np.ndarray, np.ndarray]:
 
 
 def cylinder_nodes(length: float, diameter: float, h: float, *, x0: float = 0.0, seed: int = 0,
-                   jitter: float = 1e-6, surface: str = "volume") -> NodeSet:
+                   jitter: float = 1e-6, surface: str = "volume", layers: str = "ceil") -> NodeSet:
     """Nodes for the cylinder x in [x0, x0 + length], radius diameter / 2 about the x axis (see module doc).
 
     Parameters
@@ -92,6 +103,7 @@ def cylinder_nodes(length: float, diameter: float, h: float, *, x0: float = 0.0,
     seed : int, seeds the jitter (same seed, same nodes).
     jitter : float, jitter amplitude relative to h (>= 0).
     surface : {"volume", "inscribed"}, radial scaling of the node set (module doc).
+    layers : {"ceil", "round"}, the number of layer intervals from L / h (module doc).
     """
     if not (length > 0 and diameter > 0 and h > 0):
         raise SolverError(f"a cylinder needs length, diameter, h > 0, got {length!r}, {diameter!r}, {h!r}")
@@ -99,8 +111,10 @@ def cylinder_nodes(length: float, diameter: float, h: float, *, x0: float = 0.0,
         raise SolverError(f"the node spacing h = {h:g} m exceeds the diameter {diameter:g} m")
     if surface not in SURFACES:
         raise SolverError(f"surface must be one of {SURFACES}, got {surface!r}")
+    if layers not in LAYER_RULES:
+        raise SolverError(f"layers must be one of {LAYER_RULES}, got {layers!r}")
     R = 0.5 * diameter
-    n_x = max(1, int(round(length / h)))
+    n_x = max(1, layer_count(length, h, layers))
     xs = x0 + length * np.arange(n_x + 1) / n_x
     n_r, radii, counts = _ring_counts(R, h)
     per_layer = 1 + int(counts.sum())

@@ -136,8 +136,10 @@ class Circle:
 
     def node_set(self, x0, x1, h, seed, jitter):
         """Layers of concentric rings (:func:`cnem_solver.nodes.cylinder_nodes`, the outer ring on
-        the circle: the mediator's hull is inscribed in the slab)."""
-        ns = cylinder_nodes(x1 - x0, 2.0 * self.radius, h, x0=x0, seed=seed, jitter=jitter, surface="inscribed")
+        the circle: the mediator's hull is inscribed in the slab; layers nearest h_B apart, the
+        coupling's own spacing)."""
+        ns = cylinder_nodes(x1 - x0, 2.0 * self.radius, h, x0=x0, seed=seed, jitter=jitter, surface="inscribed",
+                            layers="round")
         return ns.x + np.array([0.0, self.centre[0], self.centre[1]])
 
     @property

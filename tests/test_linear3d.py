@@ -6,9 +6,10 @@
     has the right rigid modes' absence (clamped: K positive definite on the constrained space).
 (c) docs/bending.md: on the default validation-bending the coupled beam is no stiffer than the
     continuum it is made of (the full CNEM of its own node layout), static and modal; (d) the
-    coupled CNEM's node layers are coarser than the full CNEM's (the defect that made it look stiffer
-    than its full CNEM) and (e) so the default coupled beam is not between its two models: both
-    strict xfails until the layouts agree. (f) With the layouts equal the coupled beam lies between
+    coupled CNEM's node layers are no coarser than the full CNEM's (at most h apart: ceil(L / h)
+    layer intervals; round() gave the subdomain [0, 90 mm] 22 of 4.091 mm, the defect that made the
+    coupled beam stiffer than its full CNEM) and (e) so the default coupled beam lies between its two
+    models. (f) With the layouts equal the coupled beam lies between
     its full CNEM and full DEM, and (g) the coupling's settings (h_B, l) move it by less than 0.15 %:
     the coupling adds no bending stiffness of its own. (h) The torque's linear response equals each
     engine's own static solve.
@@ -66,13 +67,6 @@ def test_coupled_bending_is_no_stiffer_than_its_continuum():
     assert own["df"] - 0.005 <= c["df"] <= own["df"] + 0.002, (c, own)
 
 
-LAYERS = ("cnem_solver.nodes.cylinder_nodes picks round(b1 / h) layers for the CNEM subdomain [0, b1] and "
-          "round(L / h) for the full beam: 4.091 mm against 4.000 mm on the default validation-bending "
-          "(90 / 4 = 22.5 rounds to even, 22), and at h_C = 4 mm the CNEM's static bending error moves by "
-          "0.33 % per 1 % of layer spacing (docs/bending.md)")
-
-
-@pytest.mark.xfail(strict=True, reason=LAYERS)
 def test_coupled_cnem_layers_no_coarser_than_the_full_cnem():
     """(d) The coupled CNEM's node layers are no farther apart than those of the full CNEM it is compared
     with (equal, or finer: a finer CNEM is softer, nearer the converged beam at this size)."""
@@ -97,12 +91,11 @@ def default_models():
     return out
 
 
-@pytest.mark.xfail(strict=True, reason=LAYERS)
 def test_default_coupled_bending_between_its_models(default_models):
     """(e) The default coupled validation-bending's static tip and f0 lie between its full CNEM's and its
-    full DEM's (against Timoshenko), or nearer than both. Measured: coupled -4.05 % / +1.81 %, full
-    CNEM -3.41 % / +1.65 %, full DEM +2.84 % / -1.57 %: the coupled beam is the stiffest, by its CNEM's
-    coarser layers (d)."""
+    full DEM's (against Timoshenko), or nearer than both. Measured: coupled -2.58 % / +1.09 % (23 layers
+    of 3.913 mm on [0, 90 mm]), full CNEM -3.41 % / +1.65 %, full DEM +2.84 % / -1.57 %; with round()'s
+    22 layers of 4.091 mm it was -4.05 % / +1.81 %, the stiffest of the three (d)."""
     sc = load_scene("validation-bending", ["model=coupled"])
     c = _errors(sc, analyse(sc))
     assert _between(c, default_models["cnem"], default_models["dem"], "du"), (c, default_models)

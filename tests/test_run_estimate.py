@@ -23,11 +23,12 @@ BONDS = ["dem.E_mu=233.3GPa", "dem.r_mu=0.6999"]
 
 @pytest.mark.parametrize("length,diameter,h", [(0.1, 0.02, 0.004), (0.1, 0.02, 0.002), (0.012, 0.002, 0.00047),
                                                (0.02, 0.002, 0.00047), (0.0087, 0.0174, 0.004), (0.05, 0.003, 0.0011)])
-def test_cylinder_node_count_is_the_node_sets(length, diameter, h):
+@pytest.mark.parametrize("rule", ["ceil", "round"])  # the CNEM's layers and the mediator's
+def test_cylinder_node_count_is_the_node_sets(length, diameter, h, rule):
     from cnem_solver.nodes import cylinder_nodes
 
-    expected = cylinder_nodes(length, diameter, h).x.shape[0]
-    assert cost._layers(length, h) * cost._rings(diameter / 2, h) == expected  # exact: the same formula
+    expected = cylinder_nodes(length, diameter, h, layers=rule).x.shape[0]
+    assert cost._layers(length, h, rule) * cost._rings(diameter / 2, h) == expected  # exact: the same formula
 
 
 @pytest.mark.parametrize("name,overrides", [

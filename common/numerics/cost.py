@@ -12,9 +12,9 @@ estimate against real runs):
 * particles: the packer's count for the DEM's domain (``dem_solver.packing``: n = round(phi V /
   (4/3 pi R^3 (1 + d^2))) with phi = :data:`PACKING_COMPACTNESS`, V the cylinder plus
   :data:`CLAMP_DEPTH_RADII` mean radii past a clamped end); 1D: the chain's spacing 2 R;
-* CNEM nodes: ``cnem_solver.nodes``' layers of rings (round(L/h) + 1 layers of an axis node and
+* CNEM nodes: ``cnem_solver.nodes``' layers of rings (ceil(L/h) + 1 layers of an axis node and
   round(R/h) rings of max(3, round(2 pi r / h)) nodes); a box: its grid; 1D: L/h + 1;
-* mediator nodes: the same rings on the bridging zone shrunk to the DEM's hull
+* mediator nodes: the same rings (round(L/h_B) + 1 layers) on the bridging zone shrunk to the DEM's hull
   (:data:`HULL_INSET_RADII` mean radii inside the section and the zone's DEM face), 1D: L_B/h_B + 1;
 * the time step: safety times the smallest critical step, 2 R / c (chain) and h / c (1D
   continuum) exactly, :data:`DT_DEM_3D` R / c and :data:`DT_CNEM_3D` h / c_P in 3D (the solvers
@@ -90,8 +90,11 @@ def _rings(radius: float, h: float) -> int:
     return 1 + sum(max(3, int(round(2.0 * math.pi * radius * j / n_r / h))) for j in range(1, n_r + 1))
 
 
-def _layers(length: float, h: float) -> int:
-    return max(1, int(round(length / h))) + 1
+def _layers(length: float, h: float, rule: str = "round") -> int:
+    """Layers (planes) at spacing about h: ceil(L/h) + 1 for a cylinder's CNEM nodes (at most h
+    apart), round(L/h) + 1 for the mediator's rings and a box's grid (``cnem_solver.nodes``)."""
+    q = length / h
+    return max(1, int(math.ceil(q - 1e-9)) if rule == "ceil" else int(round(q))) + 1
 
 
 def particle_count(scene) -> int:
@@ -122,7 +125,7 @@ def cnem_node_count(scene) -> int:
     g = scene.geometry
     if g.kind == "notched-box":
         return _layers(length, h) * _layers(g.width, h) * _layers(g.height, h)
-    return _layers(length, h) * _rings(g.diameter / 2.0, h)
+    return _layers(length, h, "ceil") * _rings(g.diameter / 2.0, h)
 
 
 def mediator_node_count(scene) -> int:
@@ -148,7 +151,7 @@ def bridge_dof_count(scene, particles: int | None = None) -> int:
     dem_len = (x1 - x0) + (CLAMP_DEPTH_RADII * R if scene.dim == 3 and "right" in scene.bc.clamped else 0.0)
     n_pb = n_p * min(1.0, (b1 - b0 + 2.0 * R) / dem_len)
     h = scene.cnem.h
-    n_x = max(1, int(round(b1 / h)))
+    n_x = _layers(b1, h, "ceil") - 1
     spacing = b1 / n_x
     layers = math.floor(b1 / spacing + 1e-9) - math.ceil(b0 / spacing - 1e-9) + 2
     per_layer = 1 if scene.dim == 1 else _rings(scene.geometry.diameter / 2.0, h)
