@@ -152,3 +152,26 @@ def test_resolver_pins_a_full_cnem_when_nothing_exceeds(tmp_path, monkeypatch):
     with pytest.raises(Exception, match="tensile_strength"):
         scene_overrides(load_scene("validation-tension", ["model=coupled", "regions.dem=auto"]))
     assert math.isfinite(rec["prerun"]["wall_s"])
+
+
+def test_run_writes_the_record_and_regions_png(tmp_path, monkeypatch):
+    """``bdcouple run`` of a coupled scene with regions.dem = auto whose criterion stays under the threshold:
+    it runs as a full CNEM (~5 s), keeps the pre-run's record and draws regions.png."""
+    import json
+
+    from common.cli.main import main
+    from common.io.report import summarize
+    from common.io.report_regions import RECORD_NAME
+
+    monkeypatch.setenv("BDCOUPLE_CACHE", str(tmp_path / "cache"))
+    run_dir = tmp_path / "run"
+    sets = ["model=coupled", "regions.dem=auto", "material.tensile_strength=50MPa", "cnem.h=5mm",
+            "time.duration=40us", "outputs.interval=20"]
+    code = main(["run", "validation-tension", *sum((["--set", s] for s in sets), []), "--run-dir", str(run_dir),
+                 "--no-progress", "--report", "--yes"])
+    assert code == 0
+    rec = json.loads((run_dir / RECORD_NAME).read_text())
+    assert rec["model"] == "cnem" and len(rec["nodes"]["peak"]) == len(rec["nodes"]["x"]) > 100
+    s = summarize(run_dir)
+    assert s["model"] == "cnem" and s["auto_region_model"] == "cnem" and s["auto_region_peak"] == rec["peak"]
+    assert s["auto_regions"] == [] and (run_dir / "report" / "regions.png").stat().st_size > 10_000

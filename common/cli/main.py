@@ -127,6 +127,10 @@ def _cmd_run(a) -> int:
     refuse_oversized(scene, est, yes=a.yes)
     scene, _ = resolve_scene(scene, progress=not a.no_progress)
     code, run_dir = launch(scene, out_root, progress=not a.no_progress, run_dir=a.run_dir, replace=a.force)
+    if scene.regions.auto_record:   # regions.dem = "auto": the pre-run's criterion field and regions with the results
+        from common.io.report_regions import store_record
+
+        store_record(run_dir, scene.regions.auto_record)
     print(f"run folder: {run_dir}")
     if code == 0:
         from common.io.report import make_plots, summarize

@@ -274,7 +274,9 @@ def make_plots(run_dir, out_dir=None) -> list[Path]:
       scale (a model drawn later covers the earlier one in the bridging zone),
       bridging zone dashed when run.h5 has ``bridge_x0``/``bridge_x1``;
     * ``crack.png`` (a DEM whose bonds can break): the broken bonds on two planes by time of
-      failure; ``free_face.png`` (pulse loads): the free face's velocity (pull-back).
+      failure; ``free_face.png`` (pulse loads): the free face's velocity (pull-back);
+    * ``regions.png`` (``regions.dem = "auto"``): the pre-run criterion's peak along x, the threshold,
+      the regions and the broken bonds (:mod:`common.io.report_regions`).
 
     Plots whose data are absent are skipped (logged).  Uses the Agg canvas
     directly, so the global pyplot backend is left alone.
@@ -296,6 +298,9 @@ def make_plots(run_dir, out_dir=None) -> list[Path]:
     _plot_free_end(run, roles, title, tf, out_dir / "free_end.png", out)
     _plot_spacetime(run, roles, title, out_dir / "spacetime_velocity.png", out)
     _plot_fracture(run, run_dir, title, out_dir, out)
+    from common.io.report_regions import plot_regions
+
+    plot_regions(run_dir, out_dir, out, title, run)   # regions.dem = "auto": regions.png
     return out
 
 
