@@ -60,6 +60,13 @@ class RunSizeError(BdcoupleError):
     exit_code = 2
 
 
+class UsageError(BdcoupleError):
+    """A command was given what it cannot use: a run folder that does not exist, too few runs, an
+    unknown name (the message lists the known ones)."""
+
+    exit_code = 2
+
+
 class UnitError(BdcoupleError):
     """A quantity string could not be parsed or has the wrong dimension."""
 

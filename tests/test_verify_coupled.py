@@ -57,6 +57,7 @@ import pytest
 from common.io.scene import load_scene
 from common.io.units import parse_quantity
 from common.numerics.beam_theory import response_along_load, response_metrics, scene_theory
+from common.numerics.histories import rel_l2
 from common.numerics.timestep import choose_dt
 from interface_server.local import build_engines, run_local
 
@@ -80,13 +81,6 @@ SAMPLES_PER_PERIOD = 200      # recorded free-end samples per period of f0 (a CN
 # a beam's three runs: 30 min down to R = 0.6 mm (the bending beam's ~20 min there); the DEM's cost grows
 # as R^-4 (particles R^-3, time step R), so a finer radius gets that much longer
 BEAM_TIMEOUT_S = 1800.0 * max(1.0, (0.6e-3 / parse_quantity(RADIUS, "length")) ** 4)
-
-
-def rel_l2(t: np.ndarray, y: np.ndarray, t_ref: np.ndarray, y_ref: np.ndarray) -> float:
-    """||y - y_ref|| / ||y_ref|| on the common span (uniform 4000-point grid, linear interpolation)."""
-    g = np.linspace(max(t[0], t_ref[0]), min(t[-1], t_ref[-1]), 4000)
-    a, b = np.interp(g, t, y), np.interp(g, t_ref, y_ref)
-    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
 def rel_l2_aligned(t, y, f0, t_ref, y_ref, f0_ref) -> float:

@@ -33,6 +33,7 @@ import numpy as np
 from common.errors import BdcoupleError
 from common.io.results import read_run
 from common.io.scene import Scene, load_scene
+from common.numerics.histories import rel_l2 as history_rel_l2  # the distance of the tables (one definition)
 from interface_server.studies.waves1d import packet_scene
 
 log = logging.getLogger(__name__)
@@ -89,19 +90,6 @@ def free_end_history(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
         if y is not None:
             return np.asarray(d["time"], dtype=float), np.asarray(y, dtype=float)
     raise BdcoupleError(f"{run_dir}: no free-end history")
-
-
-def history_rel_l2(t: np.ndarray, y: np.ndarray, t_ref: np.ndarray, y_ref: np.ndarray) -> float:
-    """||y - y_ref||_2 / ||y_ref||_2 over the common time span, both resampled linearly on 4000 instants."""
-    t0, t1 = max(t[0], t_ref[0]), min(t[-1], t_ref[-1])
-    if not t1 > t0:
-        raise BdcoupleError("the two histories share no time span")
-    g = np.linspace(t0, t1, 4000)
-    a, b = np.interp(g, t, y), np.interp(g, t_ref, y_ref)
-    nb = float(np.linalg.norm(b))
-    if nb == 0:
-        raise BdcoupleError("the reference history is identically zero")
-    return float(np.linalg.norm(a - b) / nb)
 
 
 def pareto_front(times: list[float], errors: list[float]) -> list[int]:
