@@ -172,8 +172,13 @@ class Choice:
                 f"[{self.dem_start * 1e3:.4g}, {(self.dem_start + self.L_B) * 1e3:.4g}] mm"
                 + ("; " + "; ".join(self.notes) if self.notes else ""))
 
-    def overrides(self, record: str = "") -> list[str]:
-        out = [f"model={self.model}"] if self.model != "coupled" else [f"regions.dem_start={self.dem_start!r}"]
+    def overrides(self, record: str = "", face: str = "end") -> list[str]:
+        """``--set`` lines of the choice; a full model keeps the struck face of the pre-run (``face``), so that
+        the record's x and the run's agree."""
+        if self.model == "coupled":
+            out = [f"regions.dem_start={self.dem_start!r}"]
+        else:
+            out = [f"model={self.model}"] + ([f"load.face={face}"] if face != "end" else [])
         if record:
             out.append(f"regions.auto_record={json.dumps(record)}")
         return out
@@ -249,4 +254,4 @@ def scene_overrides(scene: Scene, *, progress: bool = False) -> list[str]:
         return []
     ch, path = choose(scene)
     log.warning(ch.statement())
-    return ch.overrides(str(path) if path else "")
+    return ch.overrides(str(path) if path else "", face=scene.load.face)

@@ -119,6 +119,8 @@ def _spall_check(overrides, t_tol):
     # the elastic reflected pulse puts 3 sigma_t of tension through the whole bar within 16 us: the region
     # is the whole bar, no room for a zone, and the statement says so
     assert ch.model == "dem" and "whole body is DEM" in ch.statement()
+    # the full DEM keeps the pre-run's struck face, so that the record's x are the run's
+    assert ch.overrides("rec.json", face=s.load.face) == ["model=dem", "load.face=start", 'regions.auto_record="rec.json"']
     return pre, ch, th
 
 
