@@ -425,6 +425,7 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
             pgid = None
             for role in scene.roles:
                 ep_args = ["--listen", endpoint] if role == leader else ["--connect", endpoint]
+                ep_args += ["--mode", "peer"]  # on loopback, whatever the scene's transport.mode (hand-started runs)
                 cmd = base + [role, "--scene", str(scene_path), "--run-id", run_id, "--out", str(run_dir)] + ep_args
                 log_path = run_dir / "logs" / f"{role}.log"
                 with open(log_path, "wb") as fh:

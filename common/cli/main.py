@@ -41,8 +41,30 @@ def _setup_logging(level: str, role: str | None = None) -> None:
     logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), format=fmt, stream=sys.stderr)
 
 
+EPILOG = """examples:
+  bdcouple run                                  # the default scene, all three processes
+  bdcouple run validation-bending --set model=coupled --report
+  bdcouple compare runs/a runs/b                # did my change move the result?
+
+exit codes: 0 done; 1 an error; 2 a bad scene, option or name (nothing started); 3 transport
+(a message, a timeout); 4 a process died or stopped the run; 5 the solver (unstable, singular);
+130 interrupted (ctrl-C)
+"""
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("bdcouple")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="bdcouple", description="DEM–CNEM bridging-domain co-simulation over Zenoh")
+    p = argparse.ArgumentParser(prog="bdcouple", description="DEM–CNEM bridging-domain co-simulation over Zenoh",
+                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"bdcouple {_version()}")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -99,8 +121,14 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_arguments(q)
         q.set_defaults(command_run=command.run)
 
-    vf = sub.add_parser("verify", help="the long verification runs (pytest -m slow), kept out of the default tests")
-    vf.add_argument("what", nargs="?", default="all", help="all; dem, cnem or coupled (that model's verification file); or a pytest keyword")
+    vf = sub.add_parser("verify", help="the long verification runs (pytest -m slow), kept out of the default tests",
+                        epilog="examples:\n  bdcouple verify            # the list, with durations\n"
+                               "  bdcouple verify cnem\n  bdcouple verify validation_beam_dem_linear\n",
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    vf.add_argument("what", nargs="?", default=None,
+                    help="a verification (dem, cnem, coupled, strength, spall: tests/test_verify_NAME.py) or a "
+                         "pytest keyword of a slow test; none: the list")
+    vf.add_argument("--all", dest="run_all", action="store_true", help="run every verification (hours)")
     vf.add_argument("--tests", type=Path, default=None, help="the tests folder (default: ./tests)")
 
     b = sub.add_parser("bench", help="benchmarks (ratios measured in one run)")
@@ -241,6 +269,10 @@ def _cmd_index(a) -> int:
 
 
 def _cmd_report(a) -> int:
+    from common.errors import UsageError
+
+    if not a.run.is_dir():
+        raise UsageError(f"run folder not found: {a.run}")
     from common.io.report import make_plots, summarize
 
     if a.json:
@@ -269,19 +301,9 @@ def _cmd_study(a) -> int:
 
 
 def _cmd_verify(a) -> int:
-    import subprocess
+    from common.cli import verify
 
-    tests = a.tests if a.tests is not None else Path("tests")
-    if not tests.is_dir():
-        raise BdcoupleError(f"no tests folder at {tests}: run from a source checkout or pass --tests")
-    # a model's name selects its verification file (`dem`: tests/test_verify_dem.py), anything else
-    # is a pytest keyword (`validation_beam_dem_linear`)
-    target = tests / f"test_verify_{a.what}.py"
-    cmd = [sys.executable, "-m", "pytest", str(target if target.is_file() else tests), "-m", "slow", "-o",
-           "addopts=", "-s", "-v"]
-    if a.what != "all" and not target.is_file():
-        cmd += ["-k", a.what]
-    return subprocess.call(cmd)
+    return verify.run(a.what, a.tests, a.run_all)
 
 
 def _cmd_bench(a) -> int:

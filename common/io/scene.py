@@ -359,7 +359,11 @@ def _resolve_auto_lead(conv: dict) -> None:
 def _check_notched_box(s: Scene, errs: _Errors) -> None:
     """The notched box is a 3D full-CNEM specimen; the notch must leave a ligament and miss the ends."""
     g = s.geometry
-    if s.dim != 3 or s.model != "cnem":
+    if s.dim != 3:  # dim missing (it defaults to 1) or wrong: the field to fix is dim
+        errs.append(SceneError("dim", s.dim, "3 for geometry.kind = 'notched-box' (dim defaults to 1: write dim = 3 "
+                                             "at the top of the file)"))
+        return
+    if s.model != "cnem":
         errs.append(SceneError("geometry.kind", g.kind, "cylinder (notched-box needs dim = 3 and model = cnem)"))
         return
     x1, x2 = g.notch_x - g.notch_width / 2, g.notch_x + g.notch_width / 2
@@ -381,6 +385,9 @@ def _check_consistency(s: Scene) -> None:
     expected_geometry = "bar1d" if s.dim == 1 else "cylinder"
     if s.geometry.kind == "notched-box":
         _check_notched_box(s, errs)
+    elif s.dim == 1 and s.geometry.kind == "cylinder":  # a 3D scene without its dim (which defaults to 1)
+        errs.append(SceneError("dim", s.dim, "3 for geometry.kind = 'cylinder' (dim defaults to 1: write dim = 3 "
+                                             "at the top of the file)"))
     elif s.geometry.kind != expected_geometry:
         errs.append(SceneError("geometry.kind", s.geometry.kind, f"{expected_geometry} for dim = {s.dim}"))
     if s.load.kind == "pulse":

@@ -261,12 +261,17 @@ class Transport:
     ``handshake_timeout`` bounds the wait for a peer that has not shown up (no liveliness token);
     a peer whose token is present is setting up (a cold packing, the critical time step, the
     coupler) and is waited for up to ``setup_timeout``; ``timeout`` bounds every later message.
-    ``affinity``: the processes' CPU placement on a host (:mod:`common.transport.affinity`)."""
+    ``affinity``: the processes' CPU placement on a host (:mod:`common.transport.affinity`).
+    ``mode``: how processes started by hand reach each other (``--mode`` overrides it): ``peer``,
+    direct links (the interface listens, the solvers connect to it), or ``client``, every process
+    connects to a Zenoh router (``bdcouple router``) that routes between them
+    (:mod:`common.transport.links`). ``bdcouple run`` always uses peers on loopback."""
 
     timeout: float = 30.0
     handshake_timeout: float = 120.0
     setup_timeout: float = 21600.0
     affinity: str = "auto"
+    mode: str = "peer"
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,11 @@ Zenoh configuration (:func:`_zenoh_config`) and why:
   cross-talk between runs on one host), gossip on: peers do not relay, so
   every pair that exchanges messages needs a direct link, a peer can only be
   dialed if it listens, and gossip links two peers that connect to a third.
+* ``mode: client`` instead (:mod:`common.transport.links`, ``--mode client``): no listen
+  endpoint, connect to a router (:class:`Router`, ``bdcouple router``) that routes every message
+  and token; ``open()`` waits up to ``Links.connect_timeout`` for it and then fails naming it.
+  A peer that only connects to a router is never reached (the router does not relay between
+  peers and there is nothing to dial), so the router topology takes clients.
 * ``connect.exit_on_failure: false``, ``connect.timeout_ms: -1`` and a fast
   ``connect.retry`` (50 ms doubling up to 500 ms): the processes start in any
   order; ``open()`` returns without the peer and keeps dialing in the
@@ -60,8 +65,10 @@ import zenoh
 
 from common.errors import CodecError, ParticipantDied, TransportError, TransportTimeout
 from common.transport import codec
+from common.transport import links as _links
+from common.transport.links import Links
 
-__all__ = ["Transport", "free_tcp_port", "local_endpoint", "KEY_PREFIX", "wake_all"]
+__all__ = ["Transport", "Router", "router_config", "free_tcp_port", "local_endpoint", "KEY_PREFIX", "wake_all"]
 
 # signed envelope: msgpack payload | sequence number (u64 LE) | sender nonce (8 bytes) | HMAC-SHA256 (32 bytes)
 _SEQ = struct.Struct("<Q")
@@ -167,25 +174,9 @@ def _check_name(what: str, value: str, allow_slash: bool) -> None:
         )
 
 
-def _zenoh_config(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config:
-    """Build the zenoh Config of a participant (reasons in the module docstring)."""
-    conf: dict[str, Any] = {
-        "mode": "peer",
-        "listen": {
-            "endpoints": list(listen),
-            "timeout_ms": 0,
-            "exit_on_failure": True,
-        },
-        "connect": {
-            "endpoints": list(connect),
-            "timeout_ms": -1,
-            "exit_on_failure": False,
-            "retry": {
-                "period_init_ms": _RETRY_INIT_MS,
-                "period_max_ms": _RETRY_MAX_MS,
-                "period_increase_factor": 2,
-            },
-        },
+def _link_settings() -> dict[str, Any]:
+    """The link settings every session of a run shares, routers included (lease: module docstring)."""
+    return {
         "scouting": {
             "multicast": {"enabled": False},
             "gossip": {"enabled": True},
@@ -195,12 +186,125 @@ def _zenoh_config(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config
             "unicast": {"open_timeout": _OPEN_TIMEOUT_MS},
         },
     }
+
+
+def _zenoh_config(listen: Sequence[str], connect: Sequence[str], links: Links | None = None) -> zenoh.Config:
+    """Build the zenoh Config of a participant (reasons in the module docstring).
+
+    A client (``links.mode``) has no listen endpoint and waits for its router (``connect``) up to
+    ``links.connect_timeout`` when it opens, then fails naming it; a peer keeps dialling."""
+    links = links if links is not None else _links.current()
+    if links.mode == "client":
+        if listen:
+            raise TransportError(f"a client listens on nothing (it reaches the others through its router), "
+                                 f"got listen={list(listen)}")
+        if not connect:
+            raise TransportError("a client needs the router's endpoint to connect to")
+        conf: dict[str, Any] = {
+            "mode": "client",
+            "connect": {
+                "endpoints": list(connect),
+                "timeout_ms": max(1, int(round(1000 * links.connect_timeout))),
+                "exit_on_failure": True,
+                "retry": {
+                    "period_init_ms": _RETRY_INIT_MS,
+                    "period_max_ms": _RETRY_MAX_MS,
+                    "period_increase_factor": 2,
+                },
+            },
+            **_link_settings(),
+        }
+    else:
+        conf = {
+            "mode": "peer",
+            "listen": {
+                "endpoints": list(listen),
+                "timeout_ms": 0,
+                "exit_on_failure": True,
+            },
+            "connect": {
+                "endpoints": list(connect),
+                "timeout_ms": -1,
+                "exit_on_failure": False,
+                "retry": {
+                    "period_init_ms": _RETRY_INIT_MS,
+                    "period_max_ms": _RETRY_MAX_MS,
+                    "period_increase_factor": 2,
+                },
+            },
+            **_link_settings(),
+        }
     try:
         return zenoh.Config.from_json5(json.dumps(conf))
     except zenoh.ZError as exc:
         raise TransportError(
-            f"invalid zenoh configuration (listen={list(listen)}, connect={list(connect)}): {exc}"
+            f"invalid zenoh configuration (mode={links.mode}, listen={list(listen)}, connect={list(connect)}): {exc}"
         ) from None
+
+
+#: where ``bdcouple router`` listens without --config or --listen: loopback only
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def router_config(path: str | None = None, listen: Sequence[str] = ()) -> zenoh.Config:
+    """The zenoh Config of a router: the file at ``path`` (JSON5, e.g. compose/router.json5) or the
+    defaults, always ``mode: router``; ``listen`` replaces the file's endpoints. Lease, keep-alive,
+    open timeout and scouting are the participants' (:func:`_link_settings`) unless the file sets
+    them (a different lease changes how fast a silent process is declared dead)."""
+    try:
+        conf = zenoh.Config.from_file(str(path)) if path else zenoh.Config.from_json5(
+            json.dumps({"listen": {"endpoints": [DEFAULT_ROUTER_LISTEN]}}))
+    except zenoh.ZError as exc:
+        raise TransportError(f"cannot read the router configuration {path}: {exc}") from None
+    try:
+        conf.insert_json5("mode", '"router"')
+        for key, value in _flatten(_link_settings()):
+            if json.loads(conf.get_json(key)) is None:
+                conf.insert_json5(key, json.dumps(value))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("listen/exit_on_failure", "true")  # a port that cannot be bound: at once
+    except zenoh.ZError as exc:
+        raise TransportError(f"invalid router configuration ({path or 'defaults'}): {exc}") from None
+    return conf
+
+
+def _flatten(tree: dict, prefix: str = ""):
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            yield from _flatten(v, f"{prefix}{k}/")
+        else:
+            yield f"{prefix}{k}", v
+
+
+class Router:
+    """A Zenoh router in this process (``bdcouple router``): routes the messages and liveliness
+    tokens of the clients that connect to it. ``close()`` ends it (idempotent)."""
+
+    def __init__(self, path: str | None = None, listen: Sequence[str] = ()) -> None:
+        conf = router_config(path, listen)
+        self.listen = tuple(json.loads(conf.get_json("listen/endpoints")) or ())
+        try:
+            self._session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot start the router (listen={list(self.listen)}): {exc}") from None
+        self.zid = str(self._session.zid())
+
+    def clients(self) -> int:
+        """How many sessions are linked to this router now (clients and peers)."""
+        info = self._session.info
+        return len(list(info.peers_zid())) + len(list(info.routers_zid()))
+
+    def close(self) -> None:
+        session, self._session = getattr(self, "_session", None), None
+        if session is not None:
+            session.close()
+
+    def __enter__(self) -> Router:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
 
 
 def _callback(fn: Any) -> Any:
@@ -262,6 +366,7 @@ class Transport:
         timeout: float = 30.0,
         subscribe: Sequence[str] = (),
         key: bytes | None = None,
+        links: Links | None = None,
     ) -> None:
         """Open the session; ``timeout`` is the default of recv() and wait_for().
 
@@ -273,7 +378,8 @@ class Transport:
         (forged, altered, replayed, unsigned) is dropped and counted in
         :attr:`dropped`; all the run's participants must have it.  Raises TransportError if the
         names are not valid key chunks, no endpoint is given, or zenoh cannot
-        open (e.g. the listen port is in use).
+        open (e.g. the listen port is in use, or a client's router is not reached in time).
+        ``links``: the topology (:mod:`common.transport.links`); default the process's.
         """
         _check_name("run_id", run_id, allow_slash=False)
         _check_name("role", role, allow_slash=False)
@@ -314,13 +420,14 @@ class Transport:
         self._waker_cv = threading.Condition(threading.Lock())
         self._waker: threading.Thread | None = None
 
-        config = _zenoh_config(self.listen, self.connect)
+        self.links = links if links is not None else _links.current()
+        config = _zenoh_config(self.listen, self.connect, self.links)
         try:
             self._session = zenoh.open(config)
         except zenoh.ZError as exc:
             raise TransportError(
-                f"cannot open zenoh session for role '{role}' of run '{run_id}' "
-                f"(listen={list(self.listen)}, connect={list(self.connect)}): {exc}"
+                f"cannot open zenoh session for role '{role}' of run '{run_id}' (mode={self.links.mode}, "
+                f"listen={list(self.listen)}, connect={list(self.connect)}): {exc}"
             ) from None
         try:
             self._live_sub = self._session.liveliness().declare_subscriber(

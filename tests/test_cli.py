@@ -1,0 +1,55 @@
+"""The command line's own defects: each ends in a clean message and a documented exit code
+(``bdcouple --help``'s epilog), never a traceback and never a silent success."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from importlib.metadata import version
+
+BDCOUPLE = [sys.executable, "-m", "common.cli.main"]
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run(BDCOUPLE + list(args), capture_output=True, text=True, timeout=timeout)
+
+
+def test_version_is_the_installed_package():
+    p = _cli("--version")
+    assert p.returncode == 0 and p.stdout.strip() == f"bdcouple {version('bdcouple')}"
+
+
+def test_help_lists_exit_codes_and_examples():
+    p = _cli("--help")
+    assert p.returncode == 0
+    for text in ("exit codes:", "2 a bad scene", "4 a process died", "examples:", "bdcouple compare"):
+        assert text in p.stdout, text
+
+
+def test_report_of_a_missing_folder(tmp_path):
+    p = _cli("report", str(tmp_path / "nothere"))
+    assert p.returncode == 2 and "run folder not found" in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_verify_names_and_refusals():
+    # no name: the list with durations, and nothing run (exit 2, asks for --all)
+    p = _cli("verify")
+    assert p.returncode == 2 and "--all" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    for name in ("cnem", "dem", "coupled", "strength", "spall"):
+        assert f"  {name} " in p.stderr, name
+    # a word that is neither a verification file nor a keyword of any slow test: refused, with the list
+    p = _cli("verify", "nosuch")
+    assert p.returncode == 2 and "neither a verification nor a keyword" in p.stderr and "cnem" in p.stderr, p.stderr
+
+
+def test_a_3d_scene_without_dim_names_dim(tmp_path):
+    """A cylinder (or notched-box) scene whose file lacks ``dim = 3`` (dim defaults to 1): the error
+    names the field to fix, dim, not the geometry's kind."""
+    for scene in ("validation-tension", "notched-beam"):
+        text = _cli("scenes", "show", scene).stdout
+        lines = [ln for ln in text.splitlines() if not ln.startswith("dim")]
+        assert len(lines) == len(text.splitlines()) - 1, "the built-in scene states its dim"
+        f = tmp_path / f"{scene}.toml"
+        f.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        p = _cli("check", str(f))
+        assert p.returncode == 2 and "scene field 'dim' = 1" in p.stderr, p.stderr
+        assert "'geometry.kind'" not in p.stderr and "Traceback" not in p.stderr, p.stderr
