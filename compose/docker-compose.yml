@@ -1,38 +1,59 @@
-# Multi-host deployment: a Zenoh router and the three processes of one run.
-# Each service may be moved to another host (docker context / swarm / k8s):
-# they only need to reach the router's TCP endpoint.
+# A bdcouple run in containers: a Zenoh router and the three processes, one image.
+# The processes are clients of the router (--mode client), which routes between them, so each
+# service may run on another host: they only need to reach the router's TCP port 7447.
 #
-#   RUN_ID=beam1 SCENE=chain1d-step docker compose -f compose/docker-compose.yml up --build
+#   RUN_ID=beam1 SCENE=chain1d-step docker compose -f compose/docker-compose.yml up --build \
+#       --abort-on-container-exit --exit-code-from interface
 #
-# Results land in ./runs/$RUN_ID on the host (one HDF5 file per process).
+# returns the interface's exit code (0: the run ended well) and stops the router. Results land in
+# ./runs/$RUN_ID on the host (one HDF5 file per process); packings and numba's kernels are kept in
+# the `cache` volume between runs. Three hosts: compose/README.md.
 x-bdcouple: &bdcouple
+  image: bdcouple:latest
   build:
     context: ..
     dockerfile: compose/Dockerfile
-  volumes:
-    - ../runs:/runs
-    - ./scenes:/scenes:ro
+  init: true  # signals reach the process (docker stop: a clean stop, files closed)
+
+x-process: &process
+  <<: *bdcouple
   depends_on: [router]
+  volumes:
+    - ${RUNS_DIR:-../runs}:/runs
+    - ./scenes:/scenes:ro
+    - cache:/cache
+
+# a solver that ended well keeps its container SOLVER_LINGER s more, so that the interface's exit
+# (it leaves after the solvers), not the solver's, ends `up --abort-on-container-exit`; a solver that
+# failed exits at once with its code, and that ends the run
+x-solver: &solver
+  <<: *process
+  entrypoint: ["/bin/sh", "-c", "bdcouple \"$$@\" || exit $$?; sleep ${SOLVER_LINGER:-10}", "bdcouple"]
+  environment:
+    TINI_KILL_PROCESS_GROUP: "1"  # docker stop: the signal to bdcouple too, not only to its shell
 
 services:
   router:
-    image: eclipse/zenoh:1.10.2
-    command: ["--config", "/etc/zenoh/router.json5"]
+    <<: *bdcouple
+    command: ["router", "--config", "/etc/bdcouple/router.json5"]
     volumes:
-      - ./router.json5:/etc/zenoh/router.json5:ro
+      - ./router.json5:/etc/bdcouple/router.json5:ro
     ports: ["7447:7447"]
 
   interface:
-    <<: *bdcouple
+    <<: *process
     command: ["interface", "--scene", "${SCENE:-chain1d-step}", "--run-id", "${RUN_ID:-compose}",
-              "--out", "/runs/${RUN_ID:-compose}", "--connect", "tcp/router:7447"]
+              "--out", "/runs/${RUN_ID:-compose}", "--mode", "client", "--connect", "${ROUTER:-tcp/router:7447}"]
 
   dem:
-    <<: *bdcouple
+    <<: *solver
     command: ["dem", "--scene", "${SCENE:-chain1d-step}", "--run-id", "${RUN_ID:-compose}",
-              "--out", "/runs/${RUN_ID:-compose}", "--connect", "tcp/router:7447"]
+              "--out", "/runs/${RUN_ID:-compose}", "--mode", "client", "--connect", "${ROUTER:-tcp/router:7447}"]
 
   cnem:
-    <<: *bdcouple
+    <<: *solver
     command: ["cnem", "--scene", "${SCENE:-chain1d-step}", "--run-id", "${RUN_ID:-compose}",
-              "--out", "/runs/${RUN_ID:-compose}", "--connect", "tcp/router:7447"]
+              "--out", "/runs/${RUN_ID:-compose}", "--mode", "client", "--connect", "${ROUTER:-tcp/router:7447}"]
+
+volumes:
+  cache:
