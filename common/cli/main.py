@@ -88,6 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--out", type=Path, required=True, help="run folder")
         q.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
         q.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+        q.add_argument("--mode", choices=["peer", "client"], default=None,
+                       help="peer: direct links (default: the scene's transport.mode); client: through a router "
+                            "(bdcouple router), --connect its endpoint")
+
+    ro = sub.add_parser("router", help="run a Zenoh router: the processes of a run connect to it with --mode client")
+    ro.add_argument("--config", type=Path, default=None, help="zenoh JSON5 configuration (e.g. compose/router.json5)")
+    ro.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                    help="replaces the configuration's endpoints (default tcp/127.0.0.1:7447)")
 
     s = sub.add_parser("scenes", help="list the built-in scenes, or print one")
     s.add_argument("action", nargs="?", default="list", choices=["list", "show"])
@@ -218,10 +226,30 @@ def _cmd_participant(a) -> int:
     from common.runtime.participant import guard_process
 
     guard_process()  # SIGTERM/SIGHUP/SIGINT and the launcher's death: a clean stop, files closed
+    from common.transport import links
+
     scene = load_scene(a.scene, a.overrides)
+    links.configure(mode=a.mode or scene.transport.mode, connect_timeout=scene.transport.handshake_timeout)
     a.out.mkdir(parents=True, exist_ok=True)
     entry = participant_entry(a.command)
     entry(ParticipantArgs(scene, a.run_id, a.out, a.listen, a.connect))
+    return 0
+
+
+def _cmd_router(a) -> int:
+    import signal
+    import threading
+
+    from common.transport.session import Router
+
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, lambda *_: stop.set())
+    with Router(str(a.config) if a.config else None, a.listen) as router:
+        log.info("router %s listening on %s", router.zid, ", ".join(router.listen))
+        while not stop.wait(0.5):
+            pass
+    log.info("router stopped")
     return 0
 
 
@@ -326,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     role = a.command if a.command in ("dem", "cnem", "interface") else None
     _setup_logging(a.log_level, role)
     handlers = {"run": _cmd_run, "scenes": _cmd_scenes, "check": _cmd_check, "report": _cmd_report,
-                "bench": _cmd_bench, "study": _cmd_study, "index": _cmd_index, "verify": _cmd_verify,
+                "bench": _cmd_bench, "study": _cmd_study, "router": _cmd_router, "index": _cmd_index, "verify": _cmd_verify,
                 "dem": _cmd_participant, "cnem": _cmd_participant, "interface": _cmd_participant}
     try:
         return (handlers.get(a.command) or a.command_run)(a)

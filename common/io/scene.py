@@ -76,7 +76,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "outputs": {"interval": ("int", "[1,1000000000]"), "field_interval": ("int", "[1,1000000000]"),
                 "checkpoints": ("list", ""), "dir": ("path", "")},
     "transport": {"timeout": ("time", "(0,604800]"), "handshake_timeout": ("time", "(0,604800]"),
-                  "setup_timeout": ("time", "(0,604800]"), "affinity": ("choice:auto,none,dem-core", "")},
+                  "setup_timeout": ("time", "(0,604800]"), "affinity": ("choice:auto,none,dem-core", ""),
+                  "mode": ("choice:peer,client", "")},
     "check": {"plausibility": ("bool", "")},
 }
 _TOP = {"name", "description", "model", "dim"}
