@@ -288,6 +288,25 @@ class CnemBeam3D:
         self.g[self._fixed_nodes] = 0.0
         self.v += 0.5 * self.dt * self.g
 
+    # ------------------------------------------------------------------ restart
+    def save_state(self) -> dict:
+        """Everything the next steps depend on (checkpoint / restart): u, v, acc, the coupling g of the
+        next half-kick, the load at t, t (s), the step and the external work (J)."""
+        return {"u": self.u.copy(), "v": self.v.copy(), "acc": self.acc.copy(), "g": self.g.copy(),
+                "f_old": self._f_old.copy(), "t": float(self.t), "step": int(self.step),
+                "external_work": float(self.external_work)}
+
+    def load_state(self, state: dict) -> None:
+        """Put back a :meth:`save_state` (after ``start``, on a beam built from the same scene)."""
+        n = self.x0.shape
+        for k, name in (("u", "u"), ("v", "v"), ("acc", "acc"), ("g", "g"), ("f_old", "_f_old")):
+            a = np.array(state[k], dtype=float)
+            if a.shape != n:
+                raise ValueError(f"cnem: state {k} has shape {a.shape}, the beam {n}")
+            setattr(self, name, a)
+        self.t, self.step, self.external_work = float(state["t"]), int(state["step"]), float(state["external_work"])
+        self._f_int_at = None  # the energies' cached -K u is of the initial state
+
     # ------------------------------------------------------------------ diagnostics
     def kinetic_energy(self) -> float:
         """1/2 v . M v, J."""

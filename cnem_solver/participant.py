@@ -18,4 +18,4 @@ def build_engine(scene):
 
 def main(args: ParticipantArgs) -> None:
     run_solver(lambda: build_engine(args.scene), args.scene, args.run_id, args.out_dir, listen=args.listen,
-               connect=args.connect, role="cnem")
+               connect=args.connect, resume_step=args.resume_step, role="cnem")

@@ -11,6 +11,10 @@ the coupling first and the recording as far as it can:
 * :class:`SplitStep` - optional: ``predict_rest()`` finishes the part of the step the published
   velocities do not depend on, while the interface solves; ``correct`` must run it if the loop
   did not. The loop tests for it with ``isinstance(engine, SplitStep)``.
+* :class:`Restartable` - optional: ``save_state()`` -> the engine's whole state at the end of a step
+  (arrays, numbers, nested dicts), ``load_state(state)`` puts it back after ``start(dt)`` on an engine
+  built from the same scene, so that the following steps are bit for bit those of the run that saved
+  it (checkpoint / restart, :mod:`common.runtime.checkpoint`).
 * :class:`Recordable` - the results file's content: ``checkpoints``, ``sample()`` (the keys of
   :func:`common.numerics.sampling.energy_sample` plus any of the engine's own), ``fields()``,
   ``field_positions()``; :class:`RecordsStatics` optionally adds fixed datasets (``statics()``).
@@ -63,6 +67,17 @@ class SplitStep(Protocol):
     """Optional: the part of the step the published v* does not depend on, run while the interface solves."""
 
     def predict_rest(self) -> None: ...
+
+
+@runtime_checkable
+class Restartable(Protocol):
+    """Optional: the state a checkpoint holds (positions, velocities, the half-step quantities, the
+    step counter and time, and anything history-dependent), saved after ``correct`` and restored
+    after ``start``."""
+
+    def save_state(self) -> dict: ...
+
+    def load_state(self, state: dict) -> None: ...
 
 
 @runtime_checkable

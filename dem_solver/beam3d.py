@@ -289,6 +289,53 @@ class Beam3D:
         if first:
             log.warning("%s; running on (coupling.on_crack_in_zone = \"warn\")", msg)
 
+    # ------------------------------------------------------------------ restart
+    def save_state(self) -> dict:
+        """Everything the next steps depend on (checkpoint / restart), at the end of a step: positions,
+        velocities, rotations and spins; the forces and torques at x_{n+1} and the coupling g of the next
+        half-kick (recomputing the forces would sum the split step's two passes in another order); the
+        loads; t (s), the step, the external work (J); the bonds' failure history and the contact list
+        with its tangential springs, when the scene has them."""
+        if self._rest_pending:
+            raise SolverError("dem: a state is saved between steps, not inside one (predict_rest pending)")
+        st, d = self.state, self.dyn
+        out = {"x": st.x.copy(), "v": st.v.copy(), "q": st.q.copy(), "w": st.w.copy(),
+               "f": d.f.copy(), "torque": d.t.copy(), "g": d.g.copy(),
+               "f_ext": None if d.f_ext is None else d.f_ext.copy(),
+               "t_ext": None if d.t_ext is None else d.t_ext.copy(),
+               "t": float(self.t), "step": int(self.step), "external_work": float(self.external_work),
+               "crack_in_zone": None if self.crack_in_zone is None else dict(self.crack_in_zone)}
+        if self.failure is not None:
+            out["failure"] = {**self.failure.save_state(), "removed": int(d.field._removed)}
+        if self.contacts is not None:
+            out["contacts"] = self.contacts.save_state()
+        return out
+
+    def load_state(self, state: dict) -> None:
+        """Put back a :meth:`save_state` after ``start``, on a beam built from the same scene (in place:
+        the force field and the kernels hold these arrays)."""
+        st, d = self.state, self.dyn
+        pairs = (("x", st.x), ("v", st.v), ("q", st.q), ("w", st.w), ("f", d.f), ("torque", d.t), ("g", d.g),
+                 ("f_ext", d.f_ext), ("t_ext", d.t_ext))
+        for k, a in pairs:
+            b = state.get(k)
+            if (a is None) != (b is None) or (a is not None and np.shape(b) != a.shape):
+                raise ValueError(f"dem: state {k} has shape {np.shape(b) if b is not None else None}, "
+                                 f"the beam {None if a is None else a.shape}")
+            if a is not None:
+                a[...] = b
+        self.t, self.step, self.external_work = float(state["t"]), int(state["step"]), float(state["external_work"])
+        self.crack_in_zone = None if state.get("crack_in_zone") is None else dict(state["crack_in_zone"])
+        if (self.failure is None) != ("failure" not in state) or (self.contacts is None) != ("contacts" not in state):
+            raise ValueError("dem: the state's bond failure / contacts are not the scene's")
+        if self.failure is not None:
+            self.failure.load_state(state["failure"])
+            d.field._removed = int(state["failure"]["removed"])
+        if self.contacts is not None:
+            self.contacts.load_state(state["contacts"], x_last=st.x)
+        self._energy_step = -1
+        self._rest_pending, self._rest_energy = False, None
+
     # ------------------------------------------------------------------ diagnostics
     def free_end_response(self) -> dict:
         """Mean displacement (3,) m and rotation about x (rad) of the end face x = L: each loaded

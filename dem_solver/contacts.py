@@ -444,6 +444,31 @@ class ContactField:
             self._excl_keys = np.unique(ends[keep] * self.n + idx[keep])
         return self._excl_keys
 
+    # ------------------------------------------------------------------ restart
+    def save_state(self) -> dict:
+        """The list and its history (checkpoint / restart): the candidate pairs in their order, the
+        tangential springs, the build positions, the exclusions (bonds, with the released ones marked),
+        the counters."""
+        ptr, idx = self._excl
+        return {"pairs": self.pairs.copy(), "xi": self.xi.copy(),
+                "x_build": None if self._x_build is None else self._x_build.copy(),
+                "excl_ptr": ptr.copy(), "excl_idx": idx.copy(), "rebuilds": int(self.rebuilds),
+                "n_contacts": int(self.n_contacts)}
+
+    def load_state(self, state: dict, x_last: np.ndarray | None = None) -> None:
+        """Put back a :meth:`save_state`; ``x_last``: the positions array the next :meth:`energies` reads."""
+        self._excl = (np.ascontiguousarray(state["excl_ptr"], dtype=np.int64),
+                      np.ascontiguousarray(state["excl_idx"], dtype=np.int64))
+        self._excl_keys = None
+        self._last_bonded = None
+        self.pairs = np.zeros((0, 2), np.int64)
+        self._set_pairs(np.ascontiguousarray(state["pairs"], dtype=np.int64).reshape(-1, 2))
+        self.xi = np.ascontiguousarray(state["xi"], dtype=float).reshape(-1, 3).copy()
+        xb = state.get("x_build")
+        self._x_build = None if xb is None else np.ascontiguousarray(xb, dtype=float).copy()
+        self.rebuilds, self.n_contacts = int(state["rebuilds"]), int(state["n_contacts"])
+        self._x_last = x_last
+
     # ------------------------------------------------------------------ forces, energy
     def add_forces(self, x: np.ndarray, v: np.ndarray, w: np.ndarray, f_out: np.ndarray, t_out: np.ndarray,
                    dt: float) -> int:

@@ -213,6 +213,23 @@ class BondFailure:
         """Weighted elastic energy the broken bonds held when they broke, J."""
         return float(self.released[0])
 
+    def save_state(self) -> dict:
+        """The bonds' failure history (checkpoint / restart): alive, the broken ones in order, their
+        count, the released energy, the failure times and how many are stamped."""
+        return {"alive": self.alive.copy(), "broken": self.broken.copy(), "count": int(self._count[0]),
+                "released": float(self.released[0]), "t_fail": self.t_fail.copy(), "stamped": int(self._stamped)}
+
+    def load_state(self, state: dict) -> None:
+        """Put back a :meth:`save_state`, in place (the force field holds these arrays)."""
+        for k in ("alive", "broken", "t_fail"):
+            a = getattr(self, k)
+            if np.shape(state[k]) != a.shape:
+                raise ValueError(f"failure state {k} has shape {np.shape(state[k])}, the bonds {a.shape}")
+            a[...] = state[k]
+        self._count[0] = int(state["count"])
+        self.released[0] = float(state["released"])
+        self._stamped = int(state["stamped"])
+
     def stamp(self, t: float) -> np.ndarray:
         """Give the bonds broken since the last call the time of failure t (s); returns their indices."""
         new = self.broken[self._stamped:self.count]

@@ -37,4 +37,4 @@ def main(args: ParticipantArgs) -> None:
     if args.scene.dim == 3 and args.scene.dem.engine != "builtin":
         return engine_entry(args.scene.dem.engine)(args)
     run_solver(lambda: build_engine(args.scene), args.scene, args.run_id, args.out_dir, listen=args.listen,
-               connect=args.connect, role="dem")
+               connect=args.connect, resume_step=args.resume_step, role="dem")

@@ -15,6 +15,7 @@ import numpy as np
 
 from common.io.results import ResultFile
 from common.numerics.timestep import choose_dt, n_steps_for
+from common.runtime.checkpoint import Checkpointer, load_for_resume
 from common.runtime.participant import GUARD, PROGRESS_PERIOD, HandshakeWait, ParticipantArgs, StepClock, Stopped
 from common.transport import protocol as P
 from common.transport.affinity import place
@@ -63,6 +64,8 @@ def main(args: ParticipantArgs) -> None:
     scene = args.scene
     t_wall = time.perf_counter()
     out = None
+    ckpt = None
+    resume_step = getattr(args, "resume_step", None)
     with Transport(args.run_id, "interface", listen=args.listen, connect=args.connect,
                    timeout=scene.transport.timeout, key=run_key_from_environment()) as tr:
         try:
@@ -85,25 +88,38 @@ def main(args: ParticipantArgs) -> None:
 
             placed = place("interface", scene.transport.affinity, scene.dim)
             log.info("interface: %s", placed)
-            out = ResultFile(args.out_dir / "interface.h5", "interface", {
+            # checkpoints (common.runtime.checkpoint); a resumed run restarts after its checkpoint's step
+            ckpt = Checkpointer(args.out_dir, "interface", scene, args.run_id, dt, n_steps, hold=resume_step is not None)
+            first, meta = 1, None
+            if resume_step is not None:
+                meta, state = load_for_resume(args.out_dir, "interface", resume_step, scene, args.run_id, dt, n_steps)
+                step.load_state(state)
+                first = resume_step + 1
+                log.info("interface: resumed from its checkpoint of step %d", resume_step)
+            attrs = {
                 "role": "interface", "run_id": args.run_id, "dt": dt, "n_steps": n_steps, "model": scene.model,
                 "dim": scene.dim, "cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
                 "h_B": float(np.diff(coupler.x_B).mean()) if scene.dim == 1 else float(coupler.h_B), "l": coupler.l, "L_B": cp.L_B,
                 "dt_crit_dem": sides["dem"].dt_crit, "dt_crit_cnem": sides["cnem"].dt_crit,
-                "setup_s": step.setup_s, "affinity": placed, "scene": scene.text})
-            out.static("mediator/x", coupler.x_B)
-            for name in ("time", "residual", "residual_before", "lambda_norm"):
-                out.series(name)
-            out.series("step", (), "i8")
-            out.series("multipliers/time")
-            out.series("multipliers/lambda", (coupler.n_mediator,) if scene.dim == 1 else (coupler.n_mediator, 3))
-            out.start()
+                "setup_s": step.setup_s, "affinity": placed, "scene": scene.text}
+            if meta is not None:
+                out = ResultFile.reopen(args.out_dir / "interface.h5", "interface", meta["rows"],
+                                        {**attrs, "resumed_from_step": resume_step})
+            else:
+                out = ResultFile(args.out_dir / "interface.h5", "interface", attrs)
+                out.static("mediator/x", coupler.x_B)
+                for name in ("time", "residual", "residual_before", "lambda_norm"):
+                    out.series(name)
+                out.series("step", (), "i8")
+                out.series("multipliers/time")
+                out.series("multipliers/lambda", (coupler.n_mediator,) if scene.dim == 1 else (coupler.n_mediator, 3))
+                out.start()
 
             shapes = step.shapes
             last_progress = 0.0
             seen_repeat_hello = set()
-            clock = StepClock(("wait", "solve", "publish", "output"))
-            for n in range(1, n_steps + 1):
+            clock = StepClock(("wait", "solve", "publish", "output") + (("checkpoint",) if ckpt.enabled else ()))
+            for n in range(first, n_steps + 1):
                 clock.lap()
                 v = {}
                 for role in P.SOLVER_ROLES:
@@ -135,6 +151,10 @@ def main(args: ParticipantArgs) -> None:
                         out.append("multipliers/time", t)
                         out.append("multipliers/lambda", res.lam)
                 clock.lap("output")
+                if ckpt.due(n):  # the rows it names on disk first
+                    out.flush()
+                    ckpt.save(n, step.save_state(), out.row_counts(), t)
+                    clock.lap("checkpoint")
                 now = time.perf_counter()
                 if now - last_progress > PROGRESS_PERIOD or n == n_steps:
                     tr.publish(P.PROGRESS, P.progress("interface", n, n_steps, t))
@@ -143,7 +163,7 @@ def main(args: ParticipantArgs) -> None:
                 tr.publish(P.to_solver(role), P.stop("ok"))
             with GUARD.shield():
                 out.close({"status": "ok", "wall_time_s": time.perf_counter() - t_wall, "dropped_messages": tr.dropped,
-                           **clock.attrs(n_steps)})
+                           **clock.attrs(n_steps - first + 1), **ckpt.attrs()})
             _linger_until_solvers_leave(tr, scene.transport.timeout)
         except BaseException as exc:
             with GUARD.shield(raise_after=False):  # a second signal must not cut this short
@@ -159,3 +179,6 @@ def main(args: ParticipantArgs) -> None:
                     out.close({"status": "error", "error": reason, "wall_time_s": time.perf_counter() - t_wall,
                                "dropped_messages": tr.dropped})
             raise
+        finally:
+            if ckpt is not None:
+                ckpt.close()

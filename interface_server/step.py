@@ -69,6 +69,7 @@ class InterfaceStep:
         check_conditioning(self.coupler.cond_A, scene)
         self.shapes = {r: (s.ids.size, s.positions.shape[1]) for r, s in sides.items()}
         self.dim = sides["cnem"].positions.shape[1]
+        self.lam = None  # the last step's multipliers (a checkpoint keeps them)
 
     def __call__(self, v: dict[str, np.ndarray], residual: bool = True) -> Correction:
         """The corrections from the predicted bridge velocities v[role] (nb, dim) m/s; ``residual``:
@@ -79,4 +80,15 @@ class InterfaceStep:
         else:
             res = c.solve(v["cnem"], v["dem"], residual=residual)
         g = {r: res[f"g_{r}"].reshape(self.shapes[r]) for r in ("dem", "cnem")}
+        self.lam = res["lambda"]
         return Correction(g, res["lambda"], res["residual_before"], res["residual"])
+
+    def save_state(self) -> dict:
+        """The interface's state between steps (checkpoint / restart): the last multipliers. The solve
+        itself keeps nothing from step to step (a direct factorisation of A, built from the bridges'
+        reference positions at set-up), so a restarted interface needs only its step counter."""
+        return {"lambda": None if self.lam is None else np.array(self.lam)}
+
+    def load_state(self, state: dict) -> None:
+        lam = state.get("lambda")
+        self.lam = None if lam is None else np.array(lam)

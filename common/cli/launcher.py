@@ -120,8 +120,12 @@ def check_run_dir(run_dir: Path, force: bool = False) -> None:
 
 
 def clear_run_dir(run_dir: Path) -> None:
-    """Remove a previous run's files from ``run_dir`` (its run index, process files, logs)."""
-    for name in RUN_FILES:
+    """Remove a previous run's files from ``run_dir`` (its run index, process files, logs, checkpoints)."""
+    from common.runtime.checkpoint import CHECKPOINT_DIR
+
+    ckpt = Path(run_dir) / CHECKPOINT_DIR
+    old = [p.relative_to(run_dir) for p in ckpt.iterdir()] if ckpt.is_dir() else []
+    for name in (*RUN_FILES, *old):
         try:
             (Path(run_dir) / name).unlink()
         except FileNotFoundError:
@@ -382,22 +386,25 @@ class _Progress:
 
 
 def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path | None = None,
-           replace: bool = False) -> tuple[int, Path]:
+           replace: bool = False, resume=None) -> tuple[int, Path]:
     """Run ``scene``; return (exit code, run folder). The scene is already validated.
 
     run.h5 is written before any process starts (``status = "running"``) and again at the end
     (``ok``, ``error`` with ``failed_role`` and ``failure``, or ``interrupted``), so that a run
-    whose launcher was killed still has one. ``replace``: remove a previous run's files first."""
-    run_id = new_run_id(scene)
+    whose launcher was killed still has one. ``replace``: remove a previous run's files first.
+    ``resume`` (a :class:`common.runtime.checkpoint.ResumePlan`, :func:`resume_run`): the same run id
+    and folder, every process restarted from the plan's step, the logs continued."""
+    run_id = new_run_id(scene) if resume is None else resume.run_id
     run_dir = Path(run_dir) if run_dir is not None else Path(out_root) / run_id
     scene_path = run_dir / "scene.toml"
+    resumed = {} if resume is None else {"resumed_from_step": int(resume.step)}
     if replace:
         clear_run_dir(run_dir)
     try:
         (run_dir / "logs").mkdir(parents=True, exist_ok=True)
         scene_path.write_text(scene.text, encoding="utf-8")
         write_run_index(run_dir, {role: f"{role}.h5" for role in scene.roles}, scene.text,
-                        {**run_attributes(scene, run_id, 0.0, None), "status": "running"})
+                        {**run_attributes(scene, run_id, 0.0, None), "status": "running", **resumed})
     except (OSError, BdcoupleError) as exc:
         raise SceneError("outputs.dir", str(run_dir), f"a folder the run can create and write "
                          f"({getattr(exc, 'strerror', None) or exc})") from None
@@ -427,8 +434,10 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
                 ep_args = ["--listen", endpoint] if role == leader else ["--connect", endpoint]
                 ep_args += ["--mode", "peer"]  # on loopback, whatever the scene's transport.mode (hand-started runs)
                 cmd = base + [role, "--scene", str(scene_path), "--run-id", run_id, "--out", str(run_dir)] + ep_args
+                if resume is not None:
+                    cmd += ["--resume-step", str(resume.step)]
                 log_path = run_dir / "logs" / f"{role}.log"
-                with open(log_path, "wb") as fh:
+                with open(log_path, "wb" if resume is None else "ab") as fh:
                     proc = _start(cmd, fh, pgid, key_file)
                 pgid = proc.pid if pgid is None else pgid
                 children.append(Child(role, proc, log_path))
@@ -488,6 +497,7 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
     repair_files(run_dir, children)
     files = {c.role: f"{c.role}.h5" for c in children if (run_dir / f"{c.role}.h5").exists()}
     attrs = run_attributes(scene, run_id, wall, failed)
+    attrs.update(resumed)
     attrs["dropped_messages"] = dropped  # the launcher's (each process's are in its file)
     if failed is not None:
         attrs["failure"] = why
@@ -512,6 +522,41 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
         return ParticipantDied.exit_code, run_dir
     log.info("run finished in %.1f s: %s", wall, run_dir)
     return 0, run_dir
+
+
+def resume_run(run_dir: Path, scene_arg: str | None = None, overrides=(), *, progress: bool = True) -> tuple[int, Path]:
+    """``bdcouple run --resume RUN``: continue an interrupted run from the last checkpoint all its
+    processes completed (:mod:`common.runtime.checkpoint`), with its id, in its folder.
+
+    The scene is RUN/scene.toml, or ``scene_arg`` (with ``overrides``), resolved; it must hash as the
+    checkpoints' (CheckpointMismatch, exit 7). A folder that is no run, a run that ended ok or still
+    runs, or one without a checkpoint of every process, is refused (NoCheckpoint, exit 6). The files
+    of processes killed under a killed launcher are repaired first (:func:`repair_results`)."""
+    from common.cli.resolve import resolve_scene
+    from common.io.results import read_run_index
+    from common.runtime.checkpoint import NoCheckpoint, plan_resume
+
+    run_dir = Path(run_dir)
+    try:
+        index = read_run_index(run_dir)
+    except (FileNotFoundError, BdcoupleError) as exc:
+        raise NoCheckpoint(f"{run_dir}: not a run folder to resume ({exc})") from None
+    if index.get("status") == "ok":
+        raise NoCheckpoint(f"{run_dir}: the run ended ok, there is nothing to resume")
+    scene_path = run_dir / "scene.toml"
+    scene = loads_scene(scene_path.read_text(encoding="utf-8")) if scene_arg is None and not overrides else None
+    if scene is None:
+        from common.io.scene import load_scene
+
+        scene = load_scene(scene_arg if scene_arg is not None else scene_path, list(overrides))
+    scene, _ = resolve_scene(scene, progress=progress)
+    plan = plan_resume(run_dir, scene, str(index.get("run_id", "")))
+    for role in scene.roles:  # writers killed together with their launcher: readable, and continued
+        path = run_dir / f"{role}.h5"
+        if path.exists():
+            repair_results(path, f"{role} stopped before closing its file")
+    log.info("resuming run %s from step %d (t = %.6g s)", plan.run_id, plan.step, plan.time)
+    return launch(scene, run_dir.parent, progress=progress, run_dir=run_dir, resume=plan)
 
 
 def repair_files(run_dir: Path, children: list[Child]) -> None:

@@ -69,7 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="run a scene (built-in name or .toml file) with all its processes")
-    r.add_argument("scene", nargs="?", default=DEFAULT_SCENE, help=f"scene name or file (default {DEFAULT_SCENE})")
+    r.add_argument("scene", nargs="?", default=None, help=f"scene name or file (default {DEFAULT_SCENE}; with "
+                   "--resume: the run's own scene.toml)")
+    r.add_argument("--resume", type=Path, default=None, metavar="RUN",
+                   help="continue the run in folder RUN from the last checkpoint all its processes completed "
+                        "(outputs.checkpoint_interval); exit 6: no such checkpoint, 7: another scene")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
     r.add_argument("--out", type=Path, default=None, help="parent folder of the run folder (default: outputs.dir)")
     r.add_argument("--run-dir", type=Path, default=None, help="exact run folder to write")
@@ -88,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--out", type=Path, required=True, help="run folder")
         q.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
         q.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+        q.add_argument("--resume-step", type=int, default=None, metavar="N",
+                       help="restart from this process's checkpoint of step N in --out (the same --run-id)")
         q.add_argument("--mode", choices=["peer", "client"], default=None,
                        help="peer: direct links (default: the scene's transport.mode); client: through a router "
                             "(bdcouple router), --connect its endpoint")
@@ -153,7 +159,12 @@ def _cmd_run(a) -> int:
     from common.cli.resolve import resolve_scene
     from common.io.scene import load_scene
 
-    scene = load_scene(a.scene, a.overrides)
+    if a.resume is not None:  # the run's own folder, id and scene, from its checkpoints
+        from common.cli.launcher import resume_run
+
+        code, run_dir = resume_run(a.resume, a.scene, a.overrides, progress=not a.no_progress)
+        return _after_run(a, code, run_dir)
+    scene = load_scene(a.scene or DEFAULT_SCENE, a.overrides)
     out_root = a.out if a.out is not None else Path(scene.outputs.dir)
     # what the run will be, before anything is derived or started (a size refusal costs nothing)
     est = preflight(scene, out_root, a.run_dir, out_field="--out" if a.out is not None else "outputs.dir",
@@ -167,6 +178,11 @@ def _cmd_run(a) -> int:
         from common.io.report_regions import store_record
 
         store_record(run_dir, scene.regions.auto_record)
+    return _after_run(a, code, run_dir)
+
+
+def _after_run(a, code: int, run_dir: Path) -> int:
+    """What ``bdcouple run`` prints once its run ended: the folder and, if it ended well, the summary."""
     print(f"run folder: {run_dir}")
     if code == 0:
         from common.io.report import make_plots, summarize
@@ -182,10 +198,19 @@ def _cmd_run(a) -> int:
         if a.json:
             print(json.dumps(summary, indent=2))
         else:
-            from common.io.summary_text import format_summary
-
-            for line in format_summary(summary):  # named, in engineering units, deviations from theory in %
-                print(line)
+            keys = ("reflected_energy_fraction", "transmitted_energy_fraction", "trapped_energy_fraction",
+                    "reflection_coefficient", "transmission_coefficient", "energy_drift",
+                    "max_constraint_residual", "cond_A", "u_mean", "theory_u_mean", "f0", "theory_f0",
+                    "broken_bonds", "first_failure_time", "spall_distance", "theory_spall_distance", "spall_time",
+                    "theory_spall_time", "fracture_note", "steps", "wall_time_s")
+            for k in keys:
+                if summary.get(k) is not None:
+                    v = summary[k]
+                    print(f"  {k:30s} {v:.6g}" if isinstance(v, float) else f"  {k:30s} {v}")
+            fe = summary.get("final_energy_fractions")
+            if fe and all(v is not None for v in fe.values()):
+                print(f"  {'energy at end / external work':30s} "
+                      + ", ".join(f"{k} {100 * v:.2f} %" for k, v in fe.items()))
             for line in _time_split_lines(summary.get("time_split")):
                 print(line)
     return code
@@ -223,7 +248,7 @@ def _cmd_participant(a) -> int:
     links.configure(mode=a.mode or scene.transport.mode, connect_timeout=scene.transport.handshake_timeout)
     a.out.mkdir(parents=True, exist_ok=True)
     entry = participant_entry(a.command)
-    entry(ParticipantArgs(scene, a.run_id, a.out, a.listen, a.connect))
+    entry(ParticipantArgs(scene, a.run_id, a.out, a.listen, a.connect, resume_step=a.resume_step))
     return 0
 
 

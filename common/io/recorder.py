@@ -15,18 +15,23 @@ class Recorder:
     """Writes a :class:`~common.engine.Recordable` engine's samples to its results file.
 
     ``due(n)`` says whether step n is recorded (every ``outputs.interval`` steps and the last), so
-    that the loop can tell the engine before the step (``predict(record)``). ``watch(sample, n)``,
+    that the loop can tell the engine before the step (``predict(record)``). ``resume`` (a checkpoint's
+    ``step`` and ``rows``): continue the file of an interrupted run instead of creating it. ``watch(sample, n)``,
     if given, sees every sample before it is written and may raise (the blow-up watch): the file is
     flushed first, and the offending sample is not written.
     """
 
     def __init__(self, path: Path, engine: Recordable, scene: Scene, run_id: str, dt: float, n_steps: int,
-                 extra: dict, watch: Callable[[dict, int], None] | None = None):
+                 extra: dict, watch: Callable[[dict, int], None] | None = None, resume: dict | None = None):
         self.engine, self.scene = engine, scene
         self.n_steps = n_steps
         self.interval = scene.outputs.interval
         self.field_interval = scene.outputs.field_interval
         self.watch = watch
+        if resume is not None:  # a resumed run: the file continues from its rows at the checkpoint
+            self.file = ResultFile.reopen(path, engine.role, resume["rows"],
+                                          {"resumed_from_step": int(resume["step"]), **extra})
+            return
         attrs = {"role": engine.role, "run_id": run_id, "dt": dt, "n_steps": n_steps, "model": scene.model,
                  "dim": scene.dim, "scene": scene.text, **extra}
         self.file = ResultFile(path, engine.role, attrs)

@@ -70,6 +70,7 @@ __all__ = [
     "write_run_index",
     "read_results",
     "read_run",
+    "read_run_index",
     "repair_results",
     "run_outcome",
     "RUN_INDEX_NAME",
@@ -238,6 +239,73 @@ class ResultFile:
         self._started = False
         self._closed = False
         log.debug("created results file %s (role %s)", self.path, self.role)
+
+    #: root attributes a run's end writes: a resumed file drops them (its new end writes them again)
+    FINAL_ATTRS = ("status", "error", "wall_time_s", "build_s", "dropped_messages")
+
+    @classmethod
+    def reopen(cls, path: str | os.PathLike, role: str, rows: Mapping[str, int],
+               attrs: Mapping[str, Any] | None = None) -> "ResultFile":
+        """Continue the file of an interrupted run (checkpoint / restart): every series cut back to
+        ``rows[name]`` rows (its rows at the checkpoint the run resumes from), the previous end's
+        attributes (:data:`FINAL_ATTRS`, ``time_*``) removed, ``attrs`` written, SWMR mode on; then
+        appends go on after those rows. A file whose writer was killed must be repaired first
+        (:func:`repair_results`); a series with fewer rows than asked, or one missing from ``rows``,
+        is refused (the file is not the checkpoint's)."""
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self.role = str(role)
+        flags = superblock_status_flags(self.path) if self.path.is_file() else None
+        if not self.path.is_file():
+            raise ResultsError(f"cannot continue results file {self.path}: it does not exist")
+        if flags:
+            raise ResultsError(f"cannot continue results file {self.path}: its writer did not close it "
+                               f"(status flags 0x{flags:02x}; repair_results first)")
+        try:
+            f = h5py.File(self.path, "a", libver="latest")
+        except OSError as exc:
+            raise ResultsError(f"cannot continue results file {self.path}: {exc}") from exc
+        try:
+            if COMMITTED not in f:
+                raise ResultsError(f"{self.path}: no {COMMITTED} (the file was never started)")
+            names = f[COMMITTED].attrs.get("series", "[]")
+            names = json.loads(names.decode() if isinstance(names, bytes) else names)
+            self._series, self._row_shape, self._dtype, self._written, self._buffers = {}, {}, {}, {}, {}
+            for name in names:
+                if name not in rows:
+                    raise ResultsError(f"{self.path}: series '{name}' has no row count in the checkpoint")
+                ds, n = f[name], int(rows[name])
+                if ds.shape[0] < n:
+                    raise ResultsError(f"{self.path}: series '{name}' holds {ds.shape[0]} rows, the checkpoint "
+                                       f"{n}: the file is not the checkpoint's")
+                ds.resize(n, axis=0)
+                self._series[name], self._row_shape[name], self._dtype[name] = ds, tuple(ds.shape[1:]), ds.dtype
+                self._written[name], self._buffers[name] = n, []
+            self._names = list(names)
+            self._committed = f[COMMITTED]
+            self._committed[:] = np.array([self._written[k] for k in self._names], np.int64)
+            for key in list(f.attrs):
+                if key in self.FINAL_ATTRS or (key.startswith("time_") and key.endswith(("_s", "_steps"))):
+                    del f.attrs[key]
+            _write_attrs(f.attrs, attrs)
+            f.flush()
+            f.swmr_mode = True
+        except BaseException:
+            f.close()
+            raise
+        self._f = f
+        self._buffered_bytes = 0
+        self._max_buffered_rows = 0
+        self._last_flush = time.monotonic()
+        self._in_row = 0
+        self._started = True
+        self._closed = False
+        log.debug("continued results file %s (role %s)", self.path, self.role)
+        return self
+
+    def row_counts(self) -> dict[str, int]:
+        """Rows of every series appended so far (written + buffered): what a checkpoint records."""
+        return {k: self._written[k] + len(self._buffers[k]) for k in self._series}
 
     # ---------------------------------------------------------------- declarations
 
@@ -683,6 +751,20 @@ def repair_results(path: str | os.PathLike, reason: str) -> bool:
     except OSError as exc:
         raise ResultsError(f"cannot write the status of {path}: {exc}") from exc
     return True
+
+
+def read_run_index(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """The root attributes of ``run_dir/run.h5`` (without ``scene``), not the process files."""
+    index = Path(run_dir) / RUN_INDEX_NAME
+    if not index.is_file():
+        raise FileNotFoundError(f"run index not found: {index}")
+    try:
+        with h5py.File(index, "r") as f:
+            attrs = _read_attrs(f.attrs)
+    except OSError as exc:
+        raise ResultsError(f"cannot read run index {index}: {exc}") from exc
+    attrs.pop("scene", None)
+    return attrs
 
 
 def read_run(run_dir: str | os.PathLike) -> dict[str, Any]:

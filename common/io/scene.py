@@ -74,7 +74,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "time": {"duration": ("time", ">0"), "safety": ("dimensionless", "(0,1]"), "dt": ("time|auto", ">0"),
              "allow_unstable": ("bool", "")},
     "outputs": {"interval": ("int", "[1,1000000000]"), "field_interval": ("int", "[1,1000000000]"),
-                "checkpoints": ("list", ""), "dir": ("path", "")},
+                "checkpoints": ("list", ""), "dir": ("path", ""),
+                "checkpoint_interval": ("steps|time", "0 (off), steps in [1,1000000000], or a time > 0")},
     "transport": {"timeout": ("time", "(0,604800]"), "handshake_timeout": ("time", "(0,604800]"),
                   "setup_timeout": ("time", "(0,604800]"), "affinity": ("choice:auto,none,dem-core", ""),
                   "mode": ("choice:peer,client", "")},
@@ -135,9 +136,33 @@ def _check_magnitude(fieldname: str, raw: object, v: float) -> None:
                          "(or 0 where zero is allowed): beyond it the solvers' arithmetic overflows")
 
 
+def _steps_or_time(fname: str, raw: object) -> int | float:
+    """An integer: steps (0: off); \"off\": 0; a time with its unit (\"50 us\"; a plain number in a string is
+    SI): seconds, a float."""
+    allowed = "0 (off), an integer number of steps in [1,1000000000], or a time > 0 with its unit (e.g. \"50 us\")"
+    if isinstance(raw, bool) or not isinstance(raw, (int, str)):
+        raise SceneError(fname, raw, allowed)
+    if isinstance(raw, int):
+        if not 0 <= raw <= 1_000_000_000:
+            raise SceneError(fname, raw, allowed)
+        return raw
+    if raw.strip() in ("off", "0"):
+        return 0
+    try:
+        v = parse_quantity(raw, "time", field=fname)
+    except UnitError as exc:
+        raise SceneError(fname, raw, f"{allowed}: {exc}") from None
+    if not v > 0:
+        raise SceneError(fname, raw, allowed)
+    _check_magnitude(fname, raw, v)
+    return float(v)
+
+
 def _convert(section: str, key: str, raw: object) -> Any:
     kind, rule = _SCHEMA[section][key]
     fname = f"{section}.{key}"
+    if kind == "steps|time":
+        return _steps_or_time(fname, raw)
     if kind.startswith("choice:"):
         choices = kind[len("choice:"):].split(",")
         if not isinstance(raw, str) or raw not in choices:

@@ -246,12 +246,16 @@ class Outputs:
     """What is written. ``interval``: steps between time-series samples;
     ``field_interval``: steps between field snapshots; ``checkpoints``: empty =
     the paper's four (CnemCheckPoint, OverlapCnemCheckPoint,
-    OverlapDemCheckPoint, DemCheckPoint) placed automatically."""
+    OverlapDemCheckPoint, DemCheckPoint) placed automatically.
+    ``checkpoint_interval``: how often every process saves its whole state for a restart
+    (``bdcouple run --resume RUN``; docs/results-format.md): an integer is steps, a time with its
+    unit (``"50 us"``) is rounded to whole steps; 0 is off."""
 
     interval: int = 1
     field_interval: int = 10
     checkpoints: tuple[CheckPoint, ...] = ()
     dir: str = "runs"
+    checkpoint_interval: int | float = 0  # steps (int) or s (float); 0: no checkpoints
 
 
 @dataclass(frozen=True)

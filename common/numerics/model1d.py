@@ -146,6 +146,24 @@ class Model1D:
         else:
             self.sys.correct(self.bridge_dofs, np.asarray(g, dtype=float).reshape(-1))
 
+    # ---------------------------------------------------------------- restart
+    def save_state(self) -> dict:
+        """Everything the next steps depend on (checkpoint / restart): u, v, the accelerations a* and
+        the coupling g of the next half-kick, the load at t, t (s), the step and the external work (J)."""
+        s = self.sys
+        return {"u": s.u.copy(), "v": s.v.copy(), "a": s.a.copy(), "g": s.g.copy(), "f_ext": s.f_ext.copy(),
+                "t": float(s.t), "step": int(s.step), "external_work": float(s.external_work)}
+
+    def load_state(self, state: dict) -> None:
+        """Put back a :meth:`save_state` (after ``start``, on a model built from the same scene)."""
+        s = self.sys
+        for k in ("u", "v", "a", "g", "f_ext"):
+            a = np.asarray(state[k], dtype=float)
+            if a.shape != s.u.shape:
+                raise ValueError(f"{self.role}: state {k} has shape {a.shape}, the model {s.u.shape}")
+            setattr(s, k, a.copy())
+        s.t, s.step, s.external_work = float(state["t"]), int(state["step"]), float(state["external_work"])
+
     # ---------------------------------------------------------------- diagnostics
     def sample(self) -> dict:
         """Energies (J), check-point velocity/displacement, free-end displacement."""

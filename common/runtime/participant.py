@@ -31,6 +31,7 @@ from common.io.recorder import Recorder
 from common.io.scene import Scene
 from common.numerics.timestep import choose_dt, n_steps_for
 from common.runtime.blowup import BlowUpWatch
+from common.runtime.checkpoint import Checkpointer, check_supported, load_for_resume
 from common.transport import protocol as P
 from common.transport.affinity import place
 from common.transport import session
@@ -195,8 +196,12 @@ def _setup_listener(tr: Transport, role: str) -> progress.Listener:
 
 
 def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str, out_dir: Path, *,
-               listen=(), connect=(), role: str | None = None) -> None:
+               listen=(), connect=(), role: str | None = None, resume_step: int | None = None) -> None:
     """Run one solver process to the end of the scene (coupled: with the interface; else alone).
+
+    Every ``outputs.checkpoint_interval`` the engine's state goes to a checkpoint
+    (:mod:`common.runtime.checkpoint`); ``resume_step``: restart from this process's checkpoint of that
+    step (after the handshake, which needs the initial state), the results file continued.
 
     ``engine`` may be a zero-argument builder (then ``role`` names it): it runs once the transport is
     open, so the peers see this process's liveliness token while it sets up (a cold packing takes
@@ -205,6 +210,7 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
     role = engine.role if role is None else role
     t_wall = time.perf_counter()
     recorder = None
+    ckpt = None
     with Transport(run_id, role, listen=listen, connect=connect, timeout=scene.transport.timeout,
                    key=run_key_from_environment()) as tr:
         try:
@@ -221,6 +227,14 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
                 n_steps = n_steps_for(scene, dt)
                 energy_scale = 0.0
             engine.start(dt)
+            check_supported(engine, scene, resume_step)
+            ckpt = Checkpointer(out_dir, role, scene, run_id, dt, n_steps, hold=resume_step is not None)
+            first, resume = 1, None
+            if resume_step is not None:
+                meta, state = load_for_resume(out_dir, role, resume_step, scene, run_id, dt, n_steps)
+                engine.load_state(state)
+                resume, first = {"step": resume_step, "rows": meta["rows"]}, resume_step + 1
+                log.info("%s: resumed from its checkpoint of step %d (t = %.6g s)", role, resume_step, meta["time"])
             log.info("%s: %d dofs, dt = %.4g s, %d steps%s", role, engine.n_dofs, dt, n_steps,
                      "" if not coupled else f", {len(bridge_ids)} bridge dofs")
             placed = "affinity: uncoupled, left to the scheduler"
@@ -230,13 +244,13 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
             # the coupled run's energy scale (from setup) covers energy that reaches this model through the coupling
             watch = BlowUpWatch(role, max(energy_scale, engine.energy_scale()))
             recorder = Recorder(out_dir / f"{role}.h5", engine, scene, run_id, dt, n_steps, {"affinity": placed},
-                                watch)
+                                watch, resume=resume)
             nb = len(bridge_ids) if coupled else 0  # from the handshake: the description (dt_crit) is costly in 3D
             last_progress = 0.0
-            clock = StepClock(("compute", "overlap", "exchange", "output"))
+            clock = StepClock(("compute", "overlap", "exchange", "output") + (("checkpoint",) if ckpt.enabled else ()))
             # an engine may finish its step while the interface solves (the DEM's split step)
             split = coupled and isinstance(engine, SplitStep)
-            for n in range(1, n_steps + 1):
+            for n in range(first, n_steps + 1):
                 clock.lap()
                 v = engine.predict(recorder.due(n))
                 if coupled:
@@ -261,11 +275,15 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
                     with recorder.file.row():  # all the sample's series, or none of them (a stop in between)
                         recorder.record(n)
                 clock.lap("output")
+                if ckpt.due(n):  # the rows it names on disk first
+                    recorder.file.flush()
+                    ckpt.save(n, engine.save_state(), recorder.file.row_counts(), n * dt)
+                    clock.lap("checkpoint")
             if coupled:
                 P.expect(tr.recv(P.to_solver(role)), ("stop",), "interface")
             with GUARD.shield():
                 recorder.close("ok", wall_time_s=time.perf_counter() - t_wall, build_s=build_s,
-                               dropped_messages=tr.dropped, **clock.attrs(n_steps))
+                               dropped_messages=tr.dropped, **clock.attrs(n_steps - first + 1), **ckpt.attrs())
         except BaseException as exc:
             with GUARD.shield(raise_after=False):  # a second signal must not cut this short
                 reason = f"{type(exc).__name__}: {exc}"
@@ -280,6 +298,9 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
                     recorder.close("error", error=reason, wall_time_s=time.perf_counter() - t_wall,
                                    dropped_messages=tr.dropped)
             raise
+        finally:
+            if ckpt is not None:
+                ckpt.close()
 
 
 def _handshake(tr: Transport, engine: Engine, scene: Scene, run_id: str) -> tuple[float, int, np.ndarray, float]:
@@ -327,6 +348,7 @@ class HandshakeWait:
 class ParticipantArgs:
     """What the CLI hands a participant entry point: the resolved scene and where to talk and write."""
 
-    def __init__(self, scene: Scene, run_id: str, out_dir: Path, listen=(), connect=()):
+    def __init__(self, scene: Scene, run_id: str, out_dir: Path, listen=(), connect=(), resume_step: int | None = None):
         self.scene, self.run_id, self.out_dir = scene, run_id, Path(out_dir)
         self.listen, self.connect = list(listen), list(connect)
+        self.resume_step = resume_step  # restart from the checkpoints of this step (bdcouple run --resume)
