@@ -198,19 +198,10 @@ def _after_run(a, code: int, run_dir: Path) -> int:
         if a.json:
             print(json.dumps(summary, indent=2))
         else:
-            keys = ("reflected_energy_fraction", "transmitted_energy_fraction", "trapped_energy_fraction",
-                    "reflection_coefficient", "transmission_coefficient", "energy_drift",
-                    "max_constraint_residual", "cond_A", "u_mean", "theory_u_mean", "f0", "theory_f0",
-                    "broken_bonds", "first_failure_time", "spall_distance", "theory_spall_distance", "spall_time",
-                    "theory_spall_time", "fracture_note", "steps", "wall_time_s")
-            for k in keys:
-                if summary.get(k) is not None:
-                    v = summary[k]
-                    print(f"  {k:30s} {v:.6g}" if isinstance(v, float) else f"  {k:30s} {v}")
-            fe = summary.get("final_energy_fractions")
-            if fe and all(v is not None for v in fe.values()):
-                print(f"  {'energy at end / external work':30s} "
-                      + ", ".join(f"{k} {100 * v:.2f} %" for k, v in fe.items()))
+            from common.io.summary_text import format_summary
+
+            for line in format_summary(summary):  # named, in engineering units, deviations from theory in %
+                print(line)
             for line in _time_split_lines(summary.get("time_split")):
                 print(line)
     return code

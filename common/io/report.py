@@ -115,7 +115,7 @@ def summarize(run_dir) -> dict:
       v_inc + v_ref = v_tr then gives t + r = 1 at a weight/impedance jump.
       ``coefficient_method``, the checkpoints used, the lags (s),
       ``coefficient_sum`` = t + r and ``energy_fraction_sum`` are reported
-      too;
+      too; all None for a 3D scene (a beam's or a bar's), where they mean nothing;
     * ``max_constraint_residual`` (m/s): max of the interface ``residual``;
       ``cond_A`` (-) from the interface attributes.
 
@@ -156,7 +156,11 @@ def summarize(run_dir) -> dict:
     summary.update(_energy_metrics(run, solver_roles, model, source))
     fr = [summary[k] for k in ("reflected_energy_fraction", "transmitted_energy_fraction", "trapped_energy_fraction")]
     summary["energy_fraction_sum"] = sum(fr) if all(v is not None for v in fr) else None
-    summary.update(_coefficient_metrics(run, source, load_kind))
+    beam = _beam_metrics(run, solver_roles)  # a 3D scene: a beam's free end, or a bar's spall
+    coefficients = _coefficient_metrics(run, source, load_kind)
+    if beam:  # the 1D wave's reflection and transmission at the zone mean nothing for a 3D body: undefined
+        coefficients = {k: None for k in coefficients}
+    summary.update(coefficients)
     t, r = summary["transmission_coefficient"], summary["reflection_coefficient"]
     summary["coefficient_sum"] = t + r if t is not None and r is not None else None
     itf = _role_data(run, "interface")
@@ -164,7 +168,7 @@ def summarize(run_dir) -> dict:
     summary["max_constraint_residual"] = (float(np.nanmax(res)) if res is not None and np.isfinite(res).any()
                                           else None)
     summary["cond_A"] = _finite_float(itf["attrs"].get("cond_A")) if itf is not None else None
-    summary.update(_beam_metrics(run, solver_roles))
+    summary.update(beam)
     summary.update(crack_zone_metrics(run))  # coupled fracture: bonds broken in the bridging zone
     summary.update(region_metrics(run_dir, run))  # regions.dem = "auto": the pre-run's choice (report_regions)
     summary["time_split"] = _time_split(run)
