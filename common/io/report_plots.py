@@ -37,37 +37,64 @@ def _all_times(run: dict, roles) -> float:
     return tm
 
 
-def _plot_checkpoints(run: dict, roles: list[str], quantity: str, unit: str, label: str,
-                      title: str, tf: tuple[float, str], path: Path, out: list[Path], max_panels: int = 16) -> None:
-    names: list[str] = []
+_ROLE_NAMES = {"dem": "DEM", "cnem": "CNEM"}
+
+
+def _scale(values: list[np.ndarray], unit: str) -> tuple[float, str]:
+    """(factor, unit) with the SI prefix that reads best for the largest magnitude (m/s -> mm/s, m -> um)."""
+    peak = max((float(np.nanmax(np.abs(v))) for v in values if v.size and np.isfinite(v).any()), default=0.0)
+    for factor, prefix in ((1.0, ""), (1e-3, "m"), (1e-6, "µ"), (1e-9, "n")):
+        if peak >= factor:
+            return factor, prefix + unit
+    return 1.0, unit
+
+
+def checkpoint_panels(run: dict, roles: list[str], quantity: str) -> list[tuple[str, list]]:
+    """The check points grouped by place: one panel per x (sorted), each model's slab there overlaid
+    (two names of one model at one x, the overlap's pair in a full model, are one slab: kept once).
+    Returns [(title, [checkpoint, ...])]; titles such as "x = 85 mm, DEM and CNEM"."""
+    by_x: dict[object, list] = {}
     for r in roles:
         for nm in _checkpoint_names(_role_data(run, r)):
-            if nm not in names:
-                names.append(nm)
-    curves = []
-    for nm in names:
-        cps = [cp for r in roles if (cp := _find_checkpoint(run, nm, [r], quantity)) is not None and cp.time.size]
-        if cps:
-            curves.append((nm, cps))
+            cp = _find_checkpoint(run, nm, [r], quantity)
+            if cp is None or not cp.time.size:
+                continue
+            key = round(cp.position, 9) if cp.position is not None else nm
+            if any(c.role == r for c in by_x.get(key, [])):
+                continue
+            by_x.setdefault(key, []).append(cp)
+    keys = sorted(by_x, key=lambda k: (isinstance(k, str), k if not isinstance(k, str) else 0.0, str(k)))
+    panels = []
+    for k in keys:
+        cps = sorted(by_x[k], key=lambda c: roles.index(c.role))
+        models = " and ".join(_ROLE_NAMES.get(c.role, c.role) for c in cps)
+        where = f"x = {1e3 * k:.4g} mm" if not isinstance(k, str) else f"check point {k}"
+        panels.append((f"{where}, {models}", cps))
+    return panels
+
+
+def _plot_checkpoints(run: dict, roles: list[str], quantity: str, unit: str, label: str,
+                      title: str, tf: tuple[float, str], path: Path, out: list[Path], max_panels: int = 16) -> None:
+    curves = checkpoint_panels(run, roles, quantity)
     if not curves:
         log.info("no checkpoint %s histories: %s skipped", quantity, path.name)
         return
     if len(curves) > max_panels:
         log.info("%d checkpoints: plotting the first %d", len(curves), max_panels)
         curves = curves[:max_panels]
-    fig = _new_figure(9, 1.0 + 2.1 * len(curves))
+    fig = _new_figure(9.5, 1.0 + 2.1 * len(curves))
     axes = fig.subplots(len(curves), 1, sharex=True, squeeze=False)[:, 0]
     factor, tunit = tf
-    for ax, (nm, cps) in zip(axes, curves):
+    vf, vunit = _scale([cp.values for _, cps in curves for cp in cps], unit)
+    for ax, (panel, cps) in zip(axes, curves):
         for cp in cps:
-            where = f" (x = {cp.position:.4g} m)" if cp.position is not None else ""
-            ax.plot(cp.time / factor, cp.values, color=_MODEL_COLOURS.get(cp.role), lw=1.2,
-                    label=f"{cp.role}{where}")
-        ax.set_title(f"checkpoint {nm}", fontsize=10)
-        ax.set_ylabel(f"{label} [{unit}]")
+            ax.plot(cp.time / factor, cp.values / vf, color=_MODEL_COLOURS.get(cp.role), lw=1.1,
+                    label=_ROLE_NAMES.get(cp.role, cp.role), alpha=0.85 if len(cps) > 1 else 1.0)
+        ax.set_title(panel, fontsize=10)
+        ax.set_ylabel(f"{label} ({vunit})")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper right")
-    axes[-1].set_xlabel(f"time [{tunit}]")
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    axes[-1].set_xlabel(f"time ({tunit})")
     fig.suptitle(title)
     _save(fig, path, out)
 
@@ -257,9 +284,10 @@ def _plot_spacetime(run: dict, roles: list[str], title: str, path: Path, out: li
 def make_plots(run_dir, out_dir=None) -> list[Path]:
     """Write the PNG plots of a run folder into ``out_dir`` (default ``run_dir/report``); return their paths.
 
-    * ``checkpoint_velocity.png`` (m/s) and ``checkpoint_displacement.png``
-      (m): one panel per checkpoint name vs time, dem and cnem curves
-      overlaid where both models have that checkpoint;
+    * ``checkpoint_velocity.png`` and ``checkpoint_displacement.png``: the check
+      points' mean axial velocity and displacement vs time, one panel per place
+      (sorted by x, named "x = 85 mm, DEM and CNEM"), every model's slab there
+      overlaid, engineering units (:func:`checkpoint_panels`);
     * ``energy.png``: kinetic and internal energy per model, their total and
       the external work (J); energy outside/inside the bridging zone per
       model (J); total E = sum (kinetic + internal - external work) relative
@@ -289,9 +317,11 @@ def make_plots(run_dir, out_dir=None) -> list[Path]:
     roles = [r for r in SOLVER_ROLES if _role_data(run, r) is not None]
     tf = _time_unit(_all_times(run, roles + ["interface"]))
     out: list[Path] = []
-    _plot_checkpoints(run, roles, "velocity", "m/s", "velocity", title, tf,
+    # the check points record the slab's mean axial motion (a transverse or torque load drives the free end,
+    # free_end.png; its axial history is the coupling's noise floor there)
+    _plot_checkpoints(run, roles, "velocity", "m/s", "axial velocity", title, tf,
                       out_dir / "checkpoint_velocity.png", out)
-    _plot_checkpoints(run, roles, "displacement", "m", "displacement", title, tf,
+    _plot_checkpoints(run, roles, "displacement", "m", "axial displacement", title, tf,
                       out_dir / "checkpoint_displacement.png", out)
     _plot_energy(run, roles, title, tf, out_dir / "energy.png", out)
     _plot_residual(run, title, tf, out_dir / "constraint_residual.png", out)
