@@ -36,7 +36,7 @@ from common.numerics import auto_region as ar
 
 log = logging.getLogger(__name__)
 
-RECORD_VERSION = "auto-region-1"   # bump when the pre-run or the record changes: part of the cache key
+RECORD_VERSION = "auto-region-2"   # bump when the pre-run or the record changes: part of the cache key
 
 
 @dataclass
@@ -187,6 +187,25 @@ class Choice:
         return {"version": RECORD_VERSION, **{k: getattr(self, k) for k in self.__dataclass_fields__}}
 
 
+def variant(scene: Scene, overrides: list[str]) -> Scene:
+    """``scene`` (its resolved text) with more ``--set`` lines."""
+    from common.io.scene import apply_overrides, build_scene, dumps_toml, tomllib
+
+    raw = apply_overrides(tomllib.loads(scene.text), overrides)
+    return build_scene(raw, text=dumps_toml(raw))
+
+
+def estimates(scene: Scene, dem_start: float | None) -> dict:
+    """The cost model's wall times (s) of the full DEM, the full CNEM and (``dem_start`` given) the coupled run
+    with the DEM from there (:func:`common.numerics.cost.estimate`)."""
+    from common.numerics.cost import estimate
+
+    out = {m: estimate(variant(scene, [f"model={m}"])).wall_s for m in ("dem", "cnem")}
+    out["coupled"] = (estimate(variant(scene, [f"regions.dem_start={dem_start!r}"])).wall_s
+                      if dem_start is not None else None)
+    return out
+
+
 def choose_from(pre: PreRun, scene: Scene) -> Choice:
     """The regions and layout of ``scene`` from its pre-run."""
     thr = scene.regions.auto_threshold
@@ -199,6 +218,9 @@ def choose_from(pre: PreRun, scene: Scene) -> Choice:
     iv = ar.exceeding_intervals(xs, pk, thr)
     regions = ar.widen_and_merge(iv, mg, L, 2.0 * scene.coupling.L_B)
     lay = ar.layout(regions, L, scene.coupling.L_B, 2.0 * scene.cnem.h, scene.regions.dem_lead)
+    walls = estimates(scene, lay.dem_start)
+    if lay.model == "coupled":
+        lay = ar.cheapest(lay, walls["coupled"], walls["dem"])
     k = int(np.argmax(pre.peak))
     fin = np.isfinite(first)
     j = int(np.argmin(first)) if fin.any() else None
@@ -207,7 +229,8 @@ def choose_from(pre: PreRun, scene: Scene) -> Choice:
                   [list(i) for i in iv], mg, why, scene.coupling.L_B, [list(r) for r in regions], lay.model,
                   lay.dem_start, list(lay.dem_span) if lay.dem_span else None, list(lay.notes),
                   float(first[j]) if j is not None else None, float(pre.x[j, 0]) if j is not None else None,
-                  {"dt": pre.dt, "steps": pre.steps, "wall_s": pre.wall_s, "nodes": int(pre.x.shape[0])},
+                  {"dt": pre.dt, "steps": pre.steps, "wall_s": pre.wall_s, "nodes": int(pre.x.shape[0]),
+                   "estimated_wall_s": walls},
                   {"x": np.round(pre.x, 7).tolist(), "peak": [float(f"{v:.6g}") for v in pre.peak]})
 
 

@@ -177,3 +177,12 @@ def test_run_writes_the_record_and_regions_png(tmp_path, monkeypatch):
     s = summarize(run_dir)
     assert s["model"] == "cnem" and s["auto_region_model"] == "cnem" and s["auto_region_peak"] == rec["peak"]
     assert s["auto_regions"] == [] and (run_dir / "report" / "regions.png").stat().st_size > 10_000
+
+
+def test_the_cheaper_of_the_layouts_holding_the_regions():
+    lay = ar.layout([(30e-3, 40e-3)], 40e-3, 2.5e-3, 1e-3)
+    assert lay.model == "coupled" and ar.cheapest(lay, 5.0, 6.0) is lay          # coupled estimated cheaper: kept
+    full = ar.cheapest(lay, 7.0, 2.5)                                              # the continuum costs more
+    assert full.model == "dem" and full.dem_span == (0.0, 40e-3) and full.regions == lay.regions
+    assert "2.8 times the full DEM" in full.notes[-1]
+    assert ar.cheapest(ar.layout([], 40e-3, 2.5e-3, 1e-3), 9.0, 1.0).model == "cnem"   # no DEM stays no DEM

@@ -32,7 +32,8 @@ breaking below 69 % of it still lies in the region with a further factor 1.4 for
 The bridging zones lie outside the regions (a crack must not enter one: ``coupling.on_crack_in_zone``).
 Today's coupling has one DEM region reaching the end x = length (``regions.dem_start``):
 :func:`layout` places it from the lowest region's start, minus the zone, to the end, and says
-what that costs over the regions themselves.
+what that costs over the regions themselves. Of the layouts that hold the regions, the coupled one
+and the full DEM, :func:`cheapest` keeps the one the cost model estimates cheaper.
 """
 from __future__ import annotations
 
@@ -186,3 +187,15 @@ def layout(regions, length: float, L_B: float, min_cnem: float, dem_lead: float 
                      f"{min_cnem * 1e3:.4g} mm do not fit below it; the whole body is DEM")
         return Layout("dem", None, (0.0, length), regions, notes)
     return Layout("coupled", start, (start + L_B, length), regions, notes)
+
+
+def cheapest(lay: Layout, wall_coupled: float, wall_dem: float) -> Layout:
+    """The cheaper of two layouts that both hold the regions: the coupled ``lay`` and the full DEM, by their
+    estimated wall times (s; :func:`common.numerics.cost.estimate`). A continuum finer than the particles
+    it replaces costs more than they do; then the full DEM is the cheaper answer."""
+    if lay.model != "coupled" or wall_coupled <= wall_dem:
+        return lay
+    return Layout("dem", None, (0.0, lay.dem_span[1]), lay.regions, lay.notes + [
+        f"the coupled layout (regions.dem_start = {lay.dem_start * 1e3:.4g} mm) is estimated at {wall_coupled:.3g} s, "
+        f"{wall_coupled / wall_dem:.3g} times the full DEM's {wall_dem:.3g} s (its continuum costs more than the "
+        f"particles it replaces): the full DEM"])

@@ -140,9 +140,13 @@ def advise_regions(scene: Scene) -> dict:
     for note in ch.notes:
         L.append(f"  {note}")
     if ch.model == "dem":
-        L.append(f"  the DEM is needed everywhere: run the full DEM (`--set model=dem`, ~{fd(w_dem)}, "
-                 f"{e_dem.particles:,} particles); the coupled scene as given (~{fd(w_given)}) leaves part of the "
-                 f"region to the continuum")
+        L.append(f"  the answer is the full DEM (`--set model=dem`, ~{fd(w_dem)}, {e_dem.particles:,} particles)"
+                 + ("" if any(r[0] <= scene.bridge[1] for r in ch.regions) else
+                    f"; the coupled scene as given (DEM from {_mm(scene.regions.dem_start)}) holds the regions too, "
+                    f"at ~{fd(w_given)}"))
+        if any(r[0] <= scene.bridge[1] for r in ch.regions):
+            L.append(f"  the coupled scene as given (zone [{_mm(scene.bridge[0])}, {_mm(scene.bridge[1])}]) leaves part "
+                     f"of the regions to the zone or the continuum")
         out["wall_auto"] = w_dem
         L.append(f"  estimates: {costs}")
         return out
