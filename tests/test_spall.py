@@ -54,6 +54,9 @@ def test_spall_bar_breaks_near_its_free_end(tmp_path):
     assert -v.min() == pytest.approx(2 * 150e6 / (rho * c), rel=0.15)
     assert np.isfinite(t_fail).sum() == s["broken_bonds"] and damage.max() > 0
     assert np.all(mid[np.isfinite(t_fail), 0] < L - 3 * 0.8e-3)   # no bond of the platen broke
+    from test_dataset_units import _check_file
+
+    assert _check_file(run / "dem.h5", 3) >= 20  # the fracture, section and rear-face datasets say their units too
     rep = bdcouple("report", str(run))
     assert rep.returncode == 0, rep.stderr
     assert (run / "report" / "crack.png").stat().st_size > 10_000 and (run / "report" / "free_face.png").exists()

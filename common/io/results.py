@@ -61,6 +61,7 @@ import h5py
 import numpy as np
 
 from common.errors import BdcoupleError
+from common.io.dataset_units import units_of
 
 log = logging.getLogger(__name__)
 
@@ -316,6 +317,15 @@ class ResultFile:
             raise ResultsError(f"{self.path}: cannot {what} after start() (SWMR mode allows no new objects)")
         return self._f
 
+    def _with_units(self, name: str, attrs: Mapping[str, Any] | None) -> dict[str, Any]:
+        """A dataset's attributes with its ``units`` (:mod:`common.io.dataset_units`) unless given."""
+        out = dict(attrs or {})
+        dim = self._f.attrs.get("dim") if self._f is not None else None
+        u = units_of(name, int(dim) if dim is not None else None)
+        if u is not None and "units" not in out:
+            out["units"] = u
+        return out
+
     def static(self, name: str, array: Any, attrs: Mapping[str, Any] | None = None) -> None:
         """Write a fixed dataset, e.g. ``"fields/x"`` (N,) m or ``"checkpoints/names"`` (k,) str.
 
@@ -331,7 +341,7 @@ class ResultFile:
         if arr.dtype.kind in "OUS":
             arr = np.array([str(v) for v in arr.ravel()], dtype=h5py.string_dtype("utf-8")).reshape(arr.shape)
         ds = f.create_dataset(name, data=arr)
-        _write_attrs(ds.attrs, attrs)
+        _write_attrs(ds.attrs, self._with_units(name, attrs))
 
     def series(self, name: str, shape: tuple = (), dtype: Any = "f8",
                attrs: Mapping[str, Any] | None = None) -> None:
@@ -361,7 +371,7 @@ class ResultFile:
         fill = np.nan if dt.kind in "fc" else 0
         ds = f.create_dataset(name, shape=(0, *row_shape), maxshape=(None, *row_shape),
                               chunks=(chunk_rows, *[max(1, s) for s in row_shape]), dtype=dt, fillvalue=fill)
-        _write_attrs(ds.attrs, attrs)
+        _write_attrs(ds.attrs, self._with_units(name, attrs))
         self._series[name] = ds
         self._row_shape[name] = row_shape
         self._dtype[name] = dt

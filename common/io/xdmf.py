@@ -29,6 +29,7 @@ from xml.sax.saxutils import quoteattr
 import h5py
 import numpy as np
 
+from common.io.dataset_units import units_of
 from common.io.results import read_results
 
 log = logging.getLogger(__name__)
@@ -135,14 +136,17 @@ def write_xdmf(h5_path: Path, out_path: Path | None = None) -> Path | None:
                 cells, kind, per = delaunay_cells(x, data["attrs"].get("scene")), "Tetrahedron", ""
             else:
                 cells, kind, per = np.arange(n, dtype=np.int64).reshape(n, 1), "Polyvertex", ' NodesPerElement="1"'
-            f.create_dataset("topology", data=cells)
+            f.create_dataset("topology", data=cells).attrs["units"] = ""  # node indices
             ref = f"{side.name}:/topology"
         for name, key, shape in steps:  # snapshot i of fields/<name>: row i of the results' dataset
             source = h5py.VirtualSource(src, "/" + key, shape=(nf, *shape), dtype="f8")
             for i in range(nf):
                 layout = h5py.VirtualLayout(shape=shape, dtype="f8")
                 layout[...] = source[i]
-                f.create_virtual_dataset(f"{key}/{i}", layout, fillvalue=np.nan)
+                vds = f.create_virtual_dataset(f"{key}/{i}", layout, fillvalue=np.nan)
+                unit = units_of(key, 3)  # XDMF is written for 3D runs
+                if unit is not None:
+                    vds.attrs["units"] = unit
     topo = (f'<Topology TopologyType="{kind}" NumberOfElements="{len(cells)}"{per}>\n'
             f'        {_item(cells.shape, ref, cells.dtype)}\n      </Topology>')
     grids = []
