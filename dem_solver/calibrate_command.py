@@ -16,7 +16,7 @@ def add_arguments(cb: argparse.ArgumentParser) -> None:
     cb.add_argument("--particles", type=int, default=10000, help="particles per tension sample (>= 10^4 for the project's bound)")
     cb.add_argument("--samples", type=int, default=3, help="packings whose mean response is fitted")
     cb.add_argument("--nu-mu", type=float, default=0.3, help="beam-bond Poisson ratio")
-    cb.add_argument("--seed", type=int, default=0)
+    cb.add_argument("--seed", type=int, default=0, help="seed of the first specimen's packing (the others follow)")
     cb.add_argument("--no-check", action="store_true", help="skip the check on a fresh packing")
     cb.add_argument("--curve", action="store_true",
                     help="the packing family's calibration curve nu(r_mu), E/E_mu(r_mu) (what dem.E_mu = dem.r_mu = "

@@ -53,3 +53,20 @@ def test_a_3d_scene_without_dim_names_dim(tmp_path):
         p = _cli("check", str(f))
         assert p.returncode == 2 and "scene field 'dim' = 1" in p.stderr, p.stderr
         assert "'geometry.kind'" not in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_every_option_has_help_and_every_command_examples():
+    """Walk the parser: each sub-command has its one-line purpose, each argument and option a help
+    text, and the help ends with examples (a plugin command's own, or main's)."""
+    import argparse
+
+    from common.cli.main import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    purposes = {ca.dest: ca.help for ca in sub._choices_actions}
+    for name, sp in sub.choices.items():
+        assert purposes.get(name), f"{name}: no one-line purpose"
+        bare = [a.option_strings or [a.dest] for a in sp._actions
+                if not isinstance(a, argparse._HelpAction) and not a.help]
+        assert not bare, f"bdcouple {name}: arguments without help: {bare}"
+        assert sp.epilog and "examples:" in sp.epilog and f"bdcouple {name}" in sp.epilog, f"{name}: no examples"

@@ -74,11 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", type=Path, default=None, metavar="RUN",
                    help="continue the run in folder RUN from the last checkpoint all its processes completed "
                         "(outputs.checkpoint_interval); exit 6: no such checkpoint, 7: another scene")
-    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="change a scene field, with its unit (e.g. --set geometry.length=30mm); repeatable")
     r.add_argument("--out", type=Path, default=None, help="parent folder of the run folder (default: outputs.dir)")
     r.add_argument("--run-dir", type=Path, default=None, help="exact run folder to write")
     r.add_argument("--force", action="store_true", help="replace the run already in --run-dir (refused without it)")
-    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--no-progress", action="store_true", help="no progress bars (logs and CI)")
     r.add_argument("--json", action="store_true", help="print the JSON summary at the end")
     r.add_argument("--report", action="store_true", help="also write the PNG report and, for 3D runs, <role>.xdmf")
     r.add_argument("--yes", action="store_true",
@@ -87,11 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
     for role in ("dem", "cnem", "interface"):
         q = sub.add_parser(role, help=f"run the {role} process of a run")
         q.add_argument("--scene", required=True, help="scene name or file")
-        q.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
-        q.add_argument("--run-id", required=True)
+        q.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                       help="change a scene field, with its unit (e.g. --set geometry.length=30mm); repeatable")
+        q.add_argument("--run-id", required=True, help="the run's id, the same for its three processes")
         q.add_argument("--out", type=Path, required=True, help="run folder")
         q.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
-        q.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+        q.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                       help="an endpoint to dial (another process's --listen, or the router's); repeatable")
         q.add_argument("--resume-step", type=int, default=None, metavar="N",
                        help="restart from this process's checkpoint of step N in --out (the same --run-id)")
         q.add_argument("--mode", choices=["peer", "client"], default=None,
@@ -104,23 +107,24 @@ def build_parser() -> argparse.ArgumentParser:
                     help="replaces the configuration's endpoints (default tcp/127.0.0.1:7447)")
 
     s = sub.add_parser("scenes", help="list the built-in scenes, or print one")
-    s.add_argument("action", nargs="?", default="list", choices=["list", "show"])
-    s.add_argument("name", nargs="?")
+    s.add_argument("action", nargs="?", default="list", choices=["list", "show"], help="list (default) or show NAME")
+    s.add_argument("name", nargs="?", help="show: the scene to print as a TOML file")
 
     c = sub.add_parser("check", help="validate a scene and print it resolved")
-    c.add_argument("scene")
-    c.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    c.add_argument("scene", help="scene name or file")
+    c.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="change a scene field, with its unit (e.g. --set geometry.length=30mm); repeatable")
 
     ix = sub.add_parser("index", help="write run.h5 for a run whose processes were started by hand (several hosts)")
-    ix.add_argument("run", type=Path)
+    ix.add_argument("run", type=Path, help="the run folder the processes wrote (their --out)")
 
     rp = sub.add_parser("report", help="plots and summary of a run folder")
-    rp.add_argument("run", type=Path)
+    rp.add_argument("run", type=Path, help="a run folder (bdcouple run prints it)")
     rp.add_argument("--json", action="store_true", help="print the JSON summary instead of writing plots")
     rp.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: RUN/report)")
 
     st = sub.add_parser("study", help="parameter studies over the real processes (tables and figures)")
-    st.add_argument("what", choices=list(plugins.registered(STUDIES)))
+    st.add_argument("what", choices=list(plugins.registered(STUDIES)), help="the study")
     st.add_argument("--scene", default=None, help="speed-accuracy, stability: the beam scene (default validation-tension)")
     st.add_argument("--radius", default=None, help="3D studies: DEM mean radius, e.g. 0.6mm")
     st.add_argument("--duration", default=None, help="speed-accuracy: simulated time of every run, e.g. 150us")
@@ -147,11 +151,44 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks (ratios measured in one run)")
     b.add_argument("what", help="transport, or a solver benchmark registered under bdcouple.benchmarks (dem, cnem)")
-    b.add_argument("--steps", type=int, default=None)
+    b.add_argument("--steps", type=int, default=None, help="steps (or round trips) to time")
     b.add_argument("--sizes", default=None, help="comma-separated problem sizes (solver benchmarks)")
-    b.add_argument("--json", action="store_true")
+    b.add_argument("--json", action="store_true", help="print the results as JSON")
     b.add_argument("--lammps", default=None, metavar="PYTHON", help="dem: also time LAMMPS under this Python")
+    _add_examples(sub)
     return p
+
+
+#: two or three examples of each sub-command without its own (a plugin command may set EXAMPLES)
+EXAMPLES = {
+    "run": ["bdcouple run", "bdcouple run validation-tension --set model=dem --set dem.mean_radius=0.6mm",
+            "bdcouple run chain1d-step --set outputs.checkpoint_interval=500 --run-dir runs/c1; "
+            "bdcouple run --resume runs/c1"],
+    "dem": ["bdcouple dem --scene chain1d-step --run-id hand1 --out runs/hand1 --listen tcp/127.0.0.1:7450 "
+            "--connect tcp/127.0.0.1:7451"],
+    "cnem": ["bdcouple cnem --scene chain1d-step --run-id hand1 --out runs/hand1 --mode client "
+             "--connect tcp/127.0.0.1:7447"],
+    "interface": ["bdcouple interface --scene chain1d-step --run-id hand1 --out runs/hand1 --mode client "
+                  "--connect tcp/127.0.0.1:7447"],
+    "router": ["bdcouple router", "bdcouple router --config compose/router.json5 --listen tcp/0.0.0.0:7447"],
+    "scenes": ["bdcouple scenes", "bdcouple scenes show validation-bending > my-beam.toml"],
+    "check": ["bdcouple check my-beam.toml", "bdcouple check validation-tension --set material.E=70"],
+    "index": ["bdcouple index runs/hand1"],
+    "report": ["bdcouple report runs/<run>", "bdcouple report runs/<run> --json"],
+    "study": ["bdcouple study speed-accuracy --scene validation-tension", "bdcouple study weights"],
+    "advise": ["bdcouple advise validation-tension", "bdcouple advise spall-bar --check"],
+    "calibrate": ["bdcouple calibrate --E 70GPa --nu 0.2", "bdcouple calibrate --E 70GPa --nu 0.2 --strength 50MPa"],
+    "bench": ["bdcouple bench transport", "bdcouple bench dem --sizes 1000,4000", "bdcouple bench cnem --json"],
+}
+
+
+def _add_examples(sub) -> None:
+    """Every sub-command's help ends with examples: its own (a plugin's epilog), or EXAMPLES'."""
+    for name, sp in sub.choices.items():
+        if sp.epilog or name not in EXAMPLES:
+            continue
+        sp.epilog = "examples:\n" + "".join(f"  {e}\n" for e in EXAMPLES[name])
+        sp.formatter_class = argparse.RawDescriptionHelpFormatter
 
 
 def _cmd_run(a) -> int:

@@ -10,7 +10,8 @@ HELP = "where the DEM must be, and the coupling parameters (paper section 4.3), 
 
 def add_arguments(ad: argparse.ArgumentParser) -> None:
     ad.add_argument("scene", help="scene name or file (run as model = coupled)")
-    ad.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ad.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="change a scene field, with its unit (e.g. --set regions.dem_start=80mm); repeatable")
     ad.add_argument("--check", action="store_true", help="a short coupled test run; adjust h_B once by its deviation")
     ad.add_argument("--reference", default="cnem", choices=["cnem", "dem"], help="reference model of --check")
     ad.add_argument("--regions-only", action="store_true",
