@@ -48,7 +48,7 @@ EPILOG = """examples:
 
 exit codes: 0 done; 1 an error; 2 a bad scene, option or name (nothing started); 3 transport
 (a message, a timeout); 4 a process died or stopped the run; 5 the solver (unstable, singular);
-130 interrupted (ctrl-C)
+6 --resume: no checkpoint all the processes completed; 7 --resume: another scene; 130 interrupted (ctrl-C)
 """
 
 
