@@ -1,0 +1,207 @@
+"""Several hosts on one machine: each process in a network namespace of its own, with its own
+address from the documentation range 198.51.100.0/24, the namespaces joined by veth pairs to a
+bridge (in a namespace of its own too, so that the machine's own network is never touched).
+
+(a) peer to peer: the interface listens, the solvers connect to it; (b) through `bdcouple router`
+in a fourth namespace, the three processes its clients. The results of chain1d-step equal those of
+`bdcouple run` on loopback, bit for bit. Then a link cut in the middle of a run (`ip link set ...
+down`): the interface names the process behind it and every process ends by itself.
+
+Needs root and `ip netns` (skipped with the reason otherwise); the test creates and deletes the
+namespaces (unique names per run) and ends the processes it started by their PID.
+"""
+from __future__ import annotations
+
+import os
+import re
+import secrets
+import shutil
+import subprocess
+import time
+from datetime import datetime
+from pathlib import Path
+
+import h5py
+import pytest
+
+from common.cli.launcher import BLAS_THREAD_VARIABLES
+from hosts import BDCOUPLE, ROLES, Processes, assert_same_results, launcher_run, write_scene
+
+pytestmark = pytest.mark.integration
+
+SUBNET = "198.51.100"  # RFC 5737 TEST-NET-2: no other address is ever a target
+ADDRESSES = {"interface": 11, "dem": 12, "cnem": 13, "router": 14}
+PORT = 7447  # every host has its own network stack: the documented port, no clash with the machine's
+
+
+def _ip(*args: str) -> None:
+    out = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+    if out.returncode != 0:
+        raise RuntimeError(f"ip {' '.join(args)}: {out.stderr.strip()}")
+
+
+class Hosts:
+    """Four namespaces ("hosts") on one bridge; ``down()`` deletes them all (idempotent)."""
+
+    def __init__(self) -> None:
+        tag = f"{os.getpid() % 100000}{secrets.token_hex(2)}"
+        self.ns = {name: f"bdc{tag}-{name}" for name in ADDRESSES}
+        self.hub = f"bdc{tag}-hub"
+        self.made: list[str] = []
+
+    def up(self) -> None:
+        self._add(self.hub)
+        _ip("-n", self.hub, "link", "add", "br0", "type", "bridge")
+        _ip("-n", self.hub, "link", "set", "br0", "up")
+        for name, host in ADDRESSES.items():
+            ns = self.ns[name]
+            self._add(ns)
+            _ip("-n", ns, "link", "set", "lo", "up")
+            # the pair is made in the hub with its other end straight in the host: no name in the machine's namespace
+            _ip("-n", self.hub, "link", "add", self.port(name), "type", "veth", "peer", "name", "eth0", "netns", ns)
+            _ip("-n", self.hub, "link", "set", self.port(name), "master", "br0", "up")
+            _ip("-n", ns, "addr", "add", f"{self.addr(name)}/24", "dev", "eth0")
+            _ip("-n", ns, "link", "set", "eth0", "up")
+
+    def _add(self, ns: str) -> None:
+        _ip("netns", "add", ns)
+        self.made.append(ns)
+
+    def down(self) -> None:
+        while self.made:
+            ns = self.made.pop()
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
+
+    @staticmethod
+    def port(name: str) -> str:
+        return f"v-{name}"
+
+    @staticmethod
+    def addr(name: str) -> str:
+        return f"{SUBNET}.{ADDRESSES[name]}"
+
+    def cut(self, name: str) -> None:
+        """Take the host's link down at the bridge (its cable pulled)."""
+        _ip("-n", self.hub, "link", "set", self.port(name), "down")
+
+    def mend(self, name: str) -> None:
+        _ip("-n", self.hub, "link", "set", self.port(name), "up")
+
+    def run_in(self, name: str, argv: list[str]) -> list[str]:
+        return ["ip", "netns", "exec", self.ns[name], *argv]
+
+
+@pytest.fixture(scope="module")
+def hosts():
+    if os.geteuid() != 0:
+        pytest.skip("needs root: network namespaces, veth pairs and a bridge")
+    if shutil.which("ip") is None:
+        pytest.skip("needs iproute2's `ip` (ip netns)")
+    net = Hosts()
+    try:
+        try:
+            net.up()
+        except RuntimeError as exc:
+            pytest.skip(f"cannot make network namespaces here: {exc}")
+        yield net
+    finally:
+        net.down()
+    assert not [ns for ns in net.ns.values() if Path(f"/run/netns/{ns}").exists()]
+
+
+# chain1d-step as it is; a small coupled 3D beam: the reduced paper beam over 3 us (~530 steps, ~13 s a run)
+SCENES = {"chain1d-step": ("chain1d-step", {}), "beam3d": ("paper-beam-reduced", {"time.duration": "3 us"})}
+
+
+@pytest.fixture(scope="module")
+def references(tmp_path_factory):
+    """Each scene by `bdcouple run` on loopback (made once), and its scene file."""
+    made: dict[str, tuple[Path, Path]] = {}
+
+    def get(key: str) -> tuple[Path, Path]:
+        if key not in made:
+            folder = tmp_path_factory.mktemp(f"loopback-{key}")
+            name, overrides = SCENES[key]
+            scene = write_scene(folder, name, "s.toml", overrides)
+            launcher_run(scene, folder / "run")
+            made[key] = scene, folder / "run"
+        return made[key]
+    return get
+
+
+@pytest.fixture
+def procs():
+    p = Processes()
+    yield p
+    p.stop()  # whatever is left, by PID
+
+
+def start_run(hosts: Hosts, procs: Processes, topology: str, scene: Path, out: Path, run_id: str) -> None:
+    """The router (topology "router") and the three processes, each in its host, with the BLAS threads
+    `bdcouple run` gives its processes (one: the interface's 3D solve sums in another order with two)."""
+    env = {**os.environ, **dict.fromkeys(BLAS_THREAD_VARIABLES, "1")}
+    if topology == "router":
+        procs.start("router", hosts.run_in("router", BDCOUPLE + ["router", "--listen", f"tcp/{hosts.addr('router')}:{PORT}"]),
+                    out.parent / f"{run_id}-router.log")
+        links = {role: ["--mode", "client", "--connect", f"tcp/{hosts.addr('router')}:{PORT}"] for role in ROLES}
+    else:
+        links = {"interface": ["--mode", "peer", "--listen", f"tcp/{hosts.addr('interface')}:{PORT}"],
+                 **{r: ["--mode", "peer", "--connect", f"tcp/{hosts.addr('interface')}:{PORT}"] for r in ("dem", "cnem")}}
+    for role in ROLES:
+        argv = BDCOUPLE + [role, "--scene", str(scene), "--run-id", run_id, "--out", str(out)] + links[role]
+        procs.start(role, hosts.run_in(role, argv), out.parent / f"{run_id}-{role}.log", env=env)
+
+
+# the default run keeps to ~1 minute: chain1d-step both ways, the 3D beam and the cut link through the
+# router (the deployment's topology); the 3D beam peer to peer and the cut between peers are -m slow
+CASES = [("peer", "chain1d-step"), ("router", "chain1d-step"), ("router", "beam3d"),
+         pytest.param("peer", "beam3d", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("topology,scene", CASES)
+def test_a_run_across_hosts_equals_the_loopback_run(hosts, references, procs, tmp_path, topology, scene):
+    scene_file, loopback = references(scene)
+    out = tmp_path / "run"
+    start_run(hosts, procs, topology, scene_file, out, f"mh-{topology}")
+    codes = procs.wait(ROLES, timeout=300)
+    assert codes == dict.fromkeys(ROLES, 0), {r: (codes[r], procs.log(r)[-1500:]) for r in ROLES}
+    assert assert_same_results(out, loopback) > 10
+
+
+_STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ", re.M)
+
+
+def _logged_at(log: str, text: str) -> float | None:
+    """The wall time of the first log line holding ``text``."""
+    for line in log.splitlines():
+        if text in line and _STAMP.match(line):
+            return datetime.strptime(_STAMP.match(line).group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    return None
+
+
+@pytest.mark.parametrize("topology", ["router", pytest.param("peer", marks=pytest.mark.slow)])
+def test_a_link_cut_mid_run_names_the_host_behind_it_and_leaves_no_process(hosts, procs, tmp_path, topology):
+    scene = write_scene(tmp_path, "chain1d-step", "long.toml", {"time.duration": "400 us"})  # ~10x the step run
+    out = tmp_path / "run"
+    start_run(hosts, procs, topology, scene, out, f"cut-{topology}")
+    deadline = time.monotonic() + 120
+    while "affinity" not in procs.log("interface"):  # its set-up is over: it steps
+        assert time.monotonic() < deadline and procs.procs["interface"].poll() is None, procs.log("interface")[-2000:]
+        time.sleep(0.05)
+    time.sleep(1.0)
+    assert all(procs.procs[r].poll() is None for r in ROLES)  # mid-run
+    cut_at = time.time()
+    hosts.cut("dem")
+    try:
+        codes = procs.wait(ROLES, timeout=60)  # bounded: a process still running after this is an orphan
+    finally:
+        hosts.mend("dem")  # for the next test
+    log = procs.log("interface")
+    assert None not in codes.values(), (codes, log[-2000:])
+    assert codes["interface"] != 0 and codes["cnem"] != 0 and codes["dem"] != 0, codes
+    assert "participant 'dem' died" in log, log[-2000:]  # the culprit named
+    with h5py.File(out / "interface.h5", "r") as f:
+        assert f.attrs["status"] == "error" and "'dem'" in f.attrs["error"], dict(f.attrs)
+    seen = _logged_at(log, "liveliness token of 'dem' lost")
+    assert seen is not None, log[-2000:]
+    print(f"\n{topology}: link of dem cut, interface saw it {seen - cut_at:.2f} s later; exit codes {codes}")
