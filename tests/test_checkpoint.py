@@ -8,9 +8,9 @@ or SIGKILL of one process mid-run. Compared: every dataset of the three results 
 In process (no Zenoh): the engines' ``save_state`` / ``load_state`` through a checkpoint file, on the
 1D chain and bar, and on a 3D DEM whose bonds break and whose fragments touch with friction (the
 broken bonds, the contact list and its tangential springs are history). Over the real processes: the
-1D chain (``chain1d-step``) stopped by SIGTERM of the launcher, by SIGKILL of the DEM and of the
-interface; a small 3D coupled beam with SIGKILL of the CNEM (so each process is killed once); SIGKILL
-of the 1D CNEM is the slow test. The refusals: another scene (exit 7), no complete checkpoint, a run
+1D chain (``chain1d-step``) stopped by SIGTERM of the launcher, then, resumed, by SIGKILL of the DEM,
+then, resumed again, by SIGKILL of the interface; a small 3D coupled beam with SIGKILL of the CNEM
+(so each process is killed once); SIGKILL of the 1D CNEM is the slow test. The refusals: another scene (exit 7), no complete checkpoint, a run
 that ended ok, a running run (exit 6).
 """
 from __future__ import annotations
@@ -37,16 +37,16 @@ if not Path(BDCOUPLE[0]).exists():  # running from a source checkout
 ROLES = ("dem", "cnem", "interface")
 WAIT_LIMIT = 120.0  # s: a deadlock guard for the waits below, not a speed bound
 
-# 1D: ~1 440 steps of ~1 ms over the processes; a checkpoint every 200
-CHAIN = ["chain1d-step", "--set", "time.duration=20us"]
+# 1D: ~2 150 steps of ~1 ms over the processes; a checkpoint every 200
+CHAIN = ["chain1d-step", "--set", "time.duration=30us"]
 CHAIN_CK = ["--set", "outputs.checkpoint_interval=200"]
-# 3D: the small coupled beam of tests/test_coupled3d.py (~110 particles, ~380 nodes), ~890 steps
+# 3D: the small coupled beam of tests/test_coupled3d.py (~110 particles, ~380 nodes), 530 steps
 BEAM_SETS = ["model=coupled", "geometry.diameter=20mm", "geometry.length=100mm", "dem.mean_radius=2mm",
              "cnem.h=5mm", "regions.dem_start=80mm", "coupling.L_B=10mm", "coupling.h_B=5mm",
              "coupling.weight=cubic", "coupling.eps=0.05", "coupling.l=auto", "regions.dem_lead=0",
-             "time.duration=100us"]
+             "time.duration=60us"]
 BEAM = ["validation-tension"] + [a for o in BEAM_SETS for a in ("--set", o)]
-BEAM_CK = ["--set", "outputs.checkpoint_interval=20us"]  # a time: rounded to whole steps (177)
+BEAM_CK = ["--set", "outputs.checkpoint_interval=10us"]  # a time: rounded to whole steps (88)
 
 
 def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
@@ -225,29 +225,39 @@ def run(args, timeout=300) -> subprocess.CompletedProcess:
     return subprocess.run(BDCOUPLE + args + ["--no-progress"], capture_output=True, text=True, timeout=timeout)
 
 
-def stopped_run(run_dir: Path, scene_args, victim: str, sig: signal.Signals, after_step: int) -> int:
-    """Start the run, wait until every process has its checkpoint of ``after_step``, signal ``victim``
-    (a role or "launcher"), wait for the launcher; returns its exit code."""
-    proc = subprocess.Popen(BDCOUPLE + ["run", *scene_args, "--run-dir", str(run_dir), "--no-progress"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+def refused(args, caplog) -> tuple[int, str]:
+    """``bdcouple ARGS`` in this process (a refusal starts no process): (exit code, what it logged)."""
+    from common.cli.main import main
+
+    caplog.clear()
+    code = main(args + ["--no-progress"])
+    return code, caplog.text
+
+
+def stopped_run(run_dir: Path, args, victim: str, sig: signal.Signals, after_step: int) -> int:
+    """Start ``bdcouple run ARGS`` (a new run into run_dir, or ``--resume``), wait until every process
+    has its checkpoint of ``after_step``, signal ``victim`` (a role or "launcher"), wait for the
+    launcher; returns its exit code."""  # (a checkpoint or a later one: only the last two are kept)
+    proc = subprocess.Popen(BDCOUPLE + ["run", *args, "--no-progress"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + WAIT_LIMIT
         while time.monotonic() < deadline and proc.poll() is None:
             have = ck.list_checkpoints(run_dir)
-            if all(after_step in have.get(r, {}) for r in ROLES):
+            if all(max(have.get(r, {0: None})) >= after_step for r in ROLES):
                 break
             time.sleep(0.01)
         assert proc.poll() is None, "the run ended before it could be stopped:\n" + proc.stderr.read()[-3000:]
         pid = proc.pid if victim == "launcher" else processes_of(run_dir)[victim]
         os.kill(pid, sig)
-        _, err = proc.communicate(timeout=WAIT_LIMIT)
+        proc.communicate(timeout=WAIT_LIMIT)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert not processes_of(run_dir), "a process outlived its launcher"
-    done = read_results(run_dir / "interface.h5")["step"]
-    assert done[-1] < read_results(run_dir / "interface.h5")["attrs"]["n_steps"], "stopped too late"
+    itf = read_results(run_dir / "interface.h5")
+    assert itf["step"][-1] < itf["attrs"]["n_steps"], "stopped too late"
     return proc.returncode
 
 
@@ -260,61 +270,73 @@ def chain_reference(tmp_path_factory):
     return d
 
 
-@pytest.mark.integration
-@pytest.mark.parametrize("victim, sig", [
-    ("launcher", signal.SIGTERM),
-    ("dem", signal.SIGKILL),
-    ("interface", signal.SIGKILL),
-    pytest.param("cnem", signal.SIGKILL, marks=pytest.mark.slow),
-])
-def test_chain_resumed_equals_uninterrupted(chain_reference, tmp_path, victim, sig):
-    d = tmp_path / "run"
-    code = stopped_run(d, CHAIN + CHAIN_CK, victim, sig, after_step=600)
-    assert code != 0
-    step, _ = ck.common_step(d, ROLES)
-    assert step >= 600 and step % 200 == 0
+def _resume_and_compare(reference: Path, d: Path, step: int) -> None:
     out = run(["run", "--resume", str(d)])
     assert out.returncode == 0, out.stderr[-3000:]
     assert f"from step {step}" in out.stderr
-    assert_same_results(chain_reference, d)
+    assert_same_results(reference, d)
     for role in ROLES:
         assert read_results(d / f"{role}.h5")["attrs"]["resumed_from_step"] == step
-    # a run that ended ok has nothing to resume (exit 6)
-    again = run(["run", "--resume", str(d)])
-    assert again.returncode == ck.NoCheckpoint.exit_code and "ended ok" in again.stderr, again.stderr[-2000:]
 
 
 @pytest.mark.integration
-def test_small_3d_coupled_beam_resumed_after_sigkill_equals_uninterrupted(tmp_path):
+def test_chain_stopped_and_killed_again_and_again_resumes_equal_to_uninterrupted(chain_reference, tmp_path, caplog):
+    """One 1D run stopped three times, each time resumed: the launcher stopped (SIGTERM) past step 400,
+    the resumed run's DEM killed (SIGKILL) past 800, the next resumed run's interface killed past 1 200,
+    then resumed to its end. The files are the uninterrupted run's; a run that ended ok is refused."""
+    d = tmp_path / "run"
+    stops = [("launcher", signal.SIGTERM, 400), ("dem", signal.SIGKILL, 800), ("interface", signal.SIGKILL, 1200)]
+    args = [*CHAIN, *CHAIN_CK, "--run-dir", str(d)]
+    last = 0
+    for victim, sig, after in stops:
+        assert stopped_run(d, args, victim, sig, after) != 0
+        step, _ = ck.common_step(d, ROLES)
+        assert step >= after and step % 200 == 0 and step > last, (victim, step)
+        if last:  # the resumed run stopped: its files hold its rows up to where it went
+            assert read_results(d / "dem.h5")["attrs"]["resumed_from_step"] == last
+        last, args = step, ["--resume", str(d)]
+    _resume_and_compare(chain_reference, d, last)
+    code, err = refused(["run", "--resume", str(d)], caplog)
+    assert code == ck.NoCheckpoint.exit_code and "ended ok" in err, err[-2000:]
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_chain_resumed_after_sigkill_of_the_cnem(chain_reference, tmp_path):
+    d = tmp_path / "run"
+    assert stopped_run(d, [*CHAIN, *CHAIN_CK, "--run-dir", str(d)], "cnem", signal.SIGKILL, 600) != 0
+    _resume_and_compare(chain_reference, d, ck.common_step(d, ROLES)[0])
+
+
+@pytest.mark.integration
+def test_small_3d_coupled_beam_resumed_after_sigkill_equals_uninterrupted(tmp_path, caplog):
     """The small coupled beam (3D DEM with its split step, CNEM, the 3D coupler): SIGKILL of the CNEM
-    once every process holds its checkpoint of step 354 (interval 20 us = 177 steps), resumed; and the
+    once every process holds its checkpoint of step 176 (interval 10 us = 88 steps), resumed; and the
     refusals, which start no process: another scene (exit 7), a checkpoint missing for one process
     (exit 6)."""
     ref = tmp_path / "reference"
     out = run(["run", *BEAM, "--run-dir", str(ref)])
     assert out.returncode == 0, out.stderr[-3000:]
     d = tmp_path / "run"
-    assert stopped_run(d, BEAM + BEAM_CK, "cnem", signal.SIGKILL, after_step=354) != 0
+    assert stopped_run(d, [*BEAM, *BEAM_CK, "--run-dir", str(d)], "cnem", signal.SIGKILL, after_step=176) != 0
     step, _ = ck.common_step(d, ROLES)
-    assert step >= 354 and step % 177 == 0
+    assert step >= 176 and step % 88 == 0
 
-    other = run(["run", "--resume", str(d), "--set", "load.magnitude=999N"])
-    assert other.returncode == ck.CheckpointMismatch.exit_code == 7, other.stderr[-2000:]
-    assert "another scene" in other.stderr
+    code, err = refused(["run", "--resume", str(d), "--set", "load.magnitude=999N"], caplog)
+    assert code == ck.CheckpointMismatch.exit_code == 7 and "another scene" in err, err[-2000:]
     partial = tmp_path / "partial"
     shutil.copytree(d, partial)
     for p in (partial / ck.CHECKPOINT_DIR).glob("interface-*.npz"):
         p.unlink()
-    missing = run(["run", "--resume", str(partial)])
-    assert missing.returncode == ck.NoCheckpoint.exit_code == 6, missing.stderr[-2000:]
-    assert "no checkpoint that every process" in missing.stderr
+    code, err = refused(["run", "--resume", str(partial)], caplog)
+    assert code == ck.NoCheckpoint.exit_code == 6 and "no checkpoint that every process" in err, err[-2000:]
 
     out = run(["run", "--resume", str(d)])
     assert out.returncode == 0, out.stderr[-3000:]
     assert_same_results(ref, d)
 
 
-def test_resume_refuses_a_running_run_and_a_folder_without_run(tmp_path):
+def test_resume_refuses_a_running_run_and_a_folder_without_run(tmp_path, caplog):
     """A process of the run holds its lock (alive): refused, exit 6; so is a folder with no run."""
     scene = load_scene("chain1d-step", ["outputs.checkpoint_interval=10"])
     fd = ck.hold_lock(tmp_path, "cnem")
@@ -327,5 +349,5 @@ def test_resume_refuses_a_running_run_and_a_folder_without_run(tmp_path):
         os.close(fd)
     with pytest.raises(ck.NoCheckpoint, match="no checkpoint"):
         ck.plan_resume(tmp_path, scene, "r")
-    out = run(["run", "--resume", str(tmp_path / "nothing")])
-    assert out.returncode == 6 and "not a run folder" in out.stderr, out.stderr[-2000:]
+    code, err = refused(["run", "--resume", str(tmp_path / "nothing")], caplog)
+    assert code == 6 and "not a run folder" in err, err[-2000:]
