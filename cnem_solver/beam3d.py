@@ -66,7 +66,7 @@ from common.numerics.beam_theory import energy_scale, notched_box_theory, scene_
 from common.numerics.loads import end_load_shares, load_factor, share_kind
 from common.numerics.nn3d import Triangulation, carve
 from common.numerics.model1d import default_checkpoints
-from common.numerics.sampling import energy_sample
+from common.numerics.sampling import energy_sample, load_checkpoints
 from common.numerics.scni import NodalIntegration, cell_stiffness, lame, lumped_mass, scni, stiffness
 from common.numerics.spmv import SymmetricBlockMatrix
 from common.numerics.weights import continuum_weight
@@ -386,6 +386,7 @@ class CnemBeam3D:
             z = self.in_zone
             overlap = float(ke_n[z].sum() + e_nodes[z].sum())
         out = energy_sample(self.t, self.step, ke, ie, self.external_work, overlap, vel, disp)
+        out.update(load_checkpoints(self.scene.load.kind, self.x0, self.u, self.v, [s for _, s, _ in self.checkpoints], m))
         if self.free_end:
             out.update(self.free_end_response())
         return out

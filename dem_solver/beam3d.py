@@ -35,7 +35,7 @@ from common.io.scene import Scene
 from common.numerics.beam_theory import energy_scale, scene_theory
 from common.numerics.loads import end_load_shares, load_factor, share_kind
 from common.numerics.model1d import default_checkpoints
-from common.numerics.sampling import energy_sample
+from common.numerics.sampling import energy_sample, load_checkpoints, section_rotation
 from common.numerics.spall import free_face
 from dem_solver import integrator as vv
 from dem_solver.bonds import as_range, bonds_touching
@@ -365,6 +365,7 @@ class Beam3D:
         disp = np.array([u[m, 0].mean() for _, m, _ in self.checkpoints])
         overlap = float(ke_p[self.in_zone].sum() + ie_b[self.bond_in_zone].sum())
         out = energy_sample(self.t, self.step, ke, ie, self.external_work, overlap, vel, disp)
+        out.update(load_checkpoints(self.scene.load.kind, self.x0, u, s.v, [m for _, m, _ in self.checkpoints]))
         if self.free_end:
             out.update(self.free_end_response())
         if self.rear is not None and self.scene.load.kind == "pulse":  # the free face's pull-back signal
@@ -436,22 +437,6 @@ class Beam3D:
             p = self.bonds.pairs
             out["fracture/bond_midpoint"] = 0.5 * (self.x0[p[:, 0]] + self.x0[p[:, 1]])
         return out
-
-
-def _section_offsets(x: np.ndarray) -> np.ndarray:
-    """(k, 3) offsets (0, y, z) of points from their centroid in the cross-section."""
-    r = x - x.mean(axis=0)
-    r[:, 0] = 0.0
-    return r
-
-
-def section_rotation(x: np.ndarray, u: np.ndarray) -> float:
-    """Least-squares rotation about x (rad) of points x (k, 3) displaced by u (k, 3): sum (r x u)_x / sum |r|^2,
-    r the offsets from the points' centroid in the section, so that a translation reads 0; NaN when
-    the points have no extent in the section (one point: no rotation to read)."""
-    r = _section_offsets(x)
-    j = float(np.sum(r * r))
-    return float(np.cross(r, u)[:, 0].sum() / j) if j > 0.0 else math.nan
 
 
 def largest_bonded_component(n: int, pairs: np.ndarray) -> np.ndarray:

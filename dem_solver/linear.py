@@ -100,7 +100,7 @@ def end_load(beam, direction: int) -> np.ndarray:
 def face_response(beam, u: np.ndarray) -> dict:
     """The beam's free-end probe for a small static displacement u (6 n,): the face points' mean
     ``displacement`` (3,) m and mean ``rotation`` about x (rad), as Beam3D.free_end_response."""
-    from dem_solver.beam3d import section_rotation
+    from common.numerics.sampling import section_rotation
     idx = beam.loaded
     d = u.reshape(-1, 6)[idx, :3] + np.cross(u.reshape(-1, 6)[idx, 3:], _arm(beam))
     return {"displacement": d.mean(axis=0), "rotation": section_rotation(beam.x0[idx], d)}

@@ -173,7 +173,7 @@ def _probe(ls: LinearSystem, u: np.ndarray, axis: int | None) -> float:
     component ``axis`` (m), or (``axis`` None) the rotation about x (rad)."""
     d = ls.engines.get("dem")
     if d is not None and d.free_end:
-        from dem_solver.beam3d import section_rotation
+        from common.numerics.sampling import section_rotation
         o = ls.offsets["dem"]
         u6 = u[o:o + 6 * d.state.n].reshape(-1, 6)[d.loaded]
         uf = u6[:, :3] + np.cross(u6[:, 3:], d._arm)      # Beam3D.free_end_response, linearised

@@ -67,14 +67,17 @@ def _check_file(path: Path, dim: int) -> int:
 
 @pytest.mark.integration
 def test_real_runs_files_say_their_units(tmp_path):
-    """A coupled 1D run (three files) and a coarse full CNEM 3D beam with its XDMF sidecar: every
+    """A coupled 1D run (three files) and a coarse full CNEM torsion beam with its XDMF sidecar: every
     dataset has the table's unit, 1D's multipliers in N/m (3D: N/m^3)."""
     chain = _run(tmp_path, "chain", "chain1d-reflection")
     counts = {f.name: _check_file(f, 1) for f in sorted(chain.glob("*.h5")) if f.name != "run.h5"}
     assert set(counts) == {"dem.h5", "cnem.h5", "interface.h5"} and min(counts.values()) >= 3
     with h5py.File(chain / "interface.h5", "r") as f:
         assert f["multipliers/lambda"].attrs["units"] == "N/m"
-    beam = _run(tmp_path, "beam", "validation-tension", "--set", "model=cnem", "--set", "cnem.h=5mm",
+    beam = _run(tmp_path, "beam", "validation-torsion", "--set", "model=cnem", "--set", "cnem.h=5mm",
                 "--set", "time.duration=100us")
     assert _check_file(beam / "cnem.h5", 3) >= 10
+    with h5py.File(beam / "cnem.h5", "r") as f:  # a torque: the check points record their rotation too
+        assert f["checkpoints/rotation"].attrs["units"] == "rad"
+        assert f["checkpoints/rotation"].shape[1] == len(f["checkpoints/names"])
     assert _check_file(beam / "cnem.xdmf.h5", 3) >= 3  # topology and the snapshots' views

@@ -172,7 +172,7 @@ def test_torque_load_has_no_net_force_and_the_probe_ignores_translation():
     off the axis in a random packing: shares taken about the axis were a net transverse force, which
     excited the first bending mode and read as rotation); the probe's least-squares rotation reads a
     small rigid rotation about x exactly and a translation as 0."""
-    from dem_solver.beam3d import section_rotation
+    from common.numerics.sampling import section_rotation
     scene = load_scene("validation-torsion", SMALL + ["time.duration=10us"])
     beam = build_beam(scene)
     x, f = beam.x0[beam.loaded], beam.load_dir

@@ -19,26 +19,13 @@ import numpy as np
 
 from common.errors import BdcoupleError, UsageError
 from common.io.figures import new_figure, save, time_unit
-from common.io.report_data import array, jsonable, role_data, run_label
+from common.io.report_data import array, jsonable, role_data, run_label, run_scene
 from common.io.results import read_run
 from common.numerics.histories import rel_l2
 
 # roles whose free end / check points stand for the run, in order of preference (the DEM holds the
 # free end in the coupled scenes; a full model has one of the two)
 _ROLES = ("dem", "cnem")
-
-
-def _scene(run: dict):
-    from common.io.scene import loads_scene
-
-    text = run.get("scene") or next((run[r]["attrs"].get("scene") for r in run.get("roles", [])
-                                     if isinstance(run.get(r), dict) and run[r]["attrs"].get("scene")), None)
-    if not text:
-        return None
-    try:
-        return loads_scene(text)
-    except BdcoupleError:
-        return None
 
 
 def _checkpoints(run: dict) -> dict[str, tuple[float | None, np.ndarray, np.ndarray, str]]:
@@ -81,7 +68,7 @@ def _load(run_dir: Path) -> dict[str, Any]:
     if not run_dir.is_dir():
         raise UsageError(f"run folder not found: {run_dir}")
     run = read_run(run_dir)
-    scene = _scene(run)
+    scene = run_scene(run)
     s = summarize(run_dir)
     fe = _free_end(run, scene)
     return {"dir": run_dir, "label": run_label(run, run_dir), "summary": s, "scene": scene, "free_end": fe,

@@ -108,3 +108,18 @@ def run_label(run: dict, run_dir: Path) -> str:
     if model:
         parts.append(f"model {model}")
     return " — ".join(parts)
+
+
+def run_scene(run: dict):
+    """The run's scene (run.h5's text, else a process file's), or None when absent or unreadable."""
+    from common.errors import BdcoupleError
+    from common.io.scene import loads_scene
+
+    text = run.get("scene") or next((run[r]["attrs"].get("scene") for r in run.get("roles", [])
+                                     if isinstance(run.get(r), dict) and run[r]["attrs"].get("scene")), None)
+    if not text:
+        return None
+    try:
+        return loads_scene(text)
+    except BdcoupleError:
+        return None

@@ -18,6 +18,7 @@ from common.io.report_data import finite_float as _finite_float
 from common.io.report_data import jsonable as _jsonable
 from common.io.report_data import role_data as _role_data
 from common.io.report_data import run_label as _run_label
+from common.io.report_data import run_scene
 from common.io.report_energy import _energy
 from common.io.results import read_run
 
@@ -71,6 +72,23 @@ def checkpoint_panels(run: dict, roles: list[str], quantity: str) -> list[tuple[
         where = f"x = {1e3 * k:.4g} mm" if not isinstance(k, str) else f"check point {k}"
         panels.append((f"{where}, {models}", cps))
     return panels
+
+
+_LOAD_QUANTITIES = {  # the check points' record of what each load drives: (dataset, SI unit, axis label)
+    "transverse": (("transverse_velocity", "m/s", "transverse velocity"),
+                   ("transverse_displacement", "m", "transverse displacement")),
+    "torque": (("rotation_rate", "rad/s", "rotation rate about x"), ("rotation", "rad", "rotation about x")),
+}
+_AXIAL = (("velocity", "m/s", "axial velocity"), ("displacement", "m", "axial displacement"))
+
+
+def _checkpoint_quantities(run: dict, roles: list[str]):
+    """The two check-point quantities to plot: along the load where the files hold them, else axial."""
+    scene = run_scene(run)
+    q = _LOAD_QUANTITIES.get(scene.load.kind) if scene is not None else None
+    if q and all(f"checkpoints/{q[0][0]}" in (_role_data(run, r) or {}) for r in roles):
+        return q
+    return _AXIAL
 
 
 def _plot_checkpoints(run: dict, roles: list[str], quantity: str, unit: str, label: str,
@@ -285,7 +303,8 @@ def make_plots(run_dir, out_dir=None) -> list[Path]:
     """Write the PNG plots of a run folder into ``out_dir`` (default ``run_dir/report``); return their paths.
 
     * ``checkpoint_velocity.png`` and ``checkpoint_displacement.png``: the check
-      points' mean axial velocity and displacement vs time, one panel per place
+      points' motion along the load vs time (axial; y for a transverse load, the rotation
+      about x for a torque), one panel per place
       (sorted by x, named "x = 85 mm, DEM and CNEM"), every model's slab there
       overlaid, engineering units (:func:`checkpoint_panels`);
     * ``energy.png``: kinetic and internal energy per model, their total and
@@ -317,11 +336,11 @@ def make_plots(run_dir, out_dir=None) -> list[Path]:
     roles = [r for r in SOLVER_ROLES if _role_data(run, r) is not None]
     tf = _time_unit(_all_times(run, roles + ["interface"]))
     out: list[Path] = []
-    # the check points record the slab's mean axial motion (a transverse or torque load drives the free end,
-    # free_end.png; its axial history is the coupling's noise floor there)
-    _plot_checkpoints(run, roles, "velocity", "m/s", "axial velocity", title, tf,
-                      out_dir / "checkpoint_velocity.png", out)
-    _plot_checkpoints(run, roles, "displacement", "m", "axial displacement", title, tf,
+    # the check points' motion along the load: axial for an axial load, y for a transverse one, the rotation
+    # about x for a torque (the axial record of those is the coupling's noise floor); older files: axial
+    (rate, rate_unit, rate_label), (value, value_unit, value_label) = _checkpoint_quantities(run, roles)
+    _plot_checkpoints(run, roles, rate, rate_unit, rate_label, title, tf, out_dir / "checkpoint_velocity.png", out)
+    _plot_checkpoints(run, roles, value, value_unit, value_label, title, tf,
                       out_dir / "checkpoint_displacement.png", out)
     _plot_energy(run, roles, title, tf, out_dir / "energy.png", out)
     _plot_residual(run, title, tf, out_dir / "constraint_residual.png", out)
