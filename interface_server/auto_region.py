@@ -66,6 +66,9 @@ def prerun_scene(scene: Scene) -> Scene:
 
 
 def strength_of(scene: Scene) -> float:
+    """``material.tensile_strength`` (Pa) of a 3D scene; a SceneError naming what is missing."""
+    if scene.dim != 3:
+        raise SceneError("regions.dem", "auto", "given in 1D (the pre-run is the 3D CNEM's)")
     s = scene.material.tensile_strength
     if s is None:
         raise SceneError("material.tensile_strength", "auto", "a tensile strength (e.g. \"50 MPa\") for "

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from common.errors import SceneError
 from common.io.scene import load_scene
 from common.numerics import auto_region as ar
 from common.numerics.spall import spall_theory
@@ -151,8 +152,10 @@ def test_resolver_pins_a_full_cnem_when_nothing_exceeds(tmp_path, monkeypatch):
                                                "cnem.h=5mm", "time.duration=60us"] + lines)
     assert pinned.model == "cnem" and scene_overrides(pinned) == []          # pinned once
     assert scene_overrides(load_scene("validation-tension", ["model=coupled"])) == []   # given regions: nothing
-    with pytest.raises(Exception, match="tensile_strength"):
+    with pytest.raises(SceneError, match="tensile_strength"):
         scene_overrides(load_scene("validation-tension", ["model=coupled", "regions.dem=auto"]))
+    with pytest.raises(SceneError, match="1D"):
+        scene_overrides(load_scene("chain1d-step", ["regions.dem=auto"]))
     assert math.isfinite(rec["prerun"]["wall_s"])
 
 

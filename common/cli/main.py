@@ -210,6 +210,13 @@ def _cmd_run(a) -> int:
         print(line, file=sys.stderr)
     refuse_oversized(scene, est, yes=a.yes)
     scene, _ = resolve_scene(scene, progress=not a.no_progress)
+    if scene.regions.auto_record:   # regions.dem = "auto" chose the models: the estimate and the guard again
+        from common.numerics import cost
+
+        est = cost.estimate(scene)
+        for line in est.lines():
+            print(f"{line} (regions.dem = auto)", file=sys.stderr)
+        refuse_oversized(scene, est, yes=a.yes)
     code, run_dir = launch(scene, out_root, progress=not a.no_progress, run_dir=a.run_dir, replace=a.force)
     if scene.regions.auto_record:   # regions.dem = "auto": the pre-run's criterion field and regions with the results
         from common.io.report_regions import store_record
