@@ -100,6 +100,11 @@ def _fracture_lines(s: dict) -> list[str]:
     return out
 
 
+def _present(s: dict, items) -> list[str]:
+    """Each (key, format) whose value is a finite number, formatted (format None: the time step)."""
+    return [(f"dt {engineering(s[k], 's')}" if fmt is None else fmt.format(s[k])) for k, fmt in items if _ok(s.get(k))]
+
+
 def format_summary(s: dict) -> list[str]:
     """The lines of the summary (module doc); nothing for a key the run does not define."""
     lines = _beam_lines(s) + _wave_lines(s) + _fracture_lines(s)
@@ -111,20 +116,11 @@ def format_summary(s: dict) -> list[str]:
         lines.append("  energy at the end, of the external work: "
                      + ", ".join(f"{names.get(k, k)} {100 * v:.2f} %" for k, v in fe.items()))
     if s.get("model") == "coupled":
-        parts = []
-        if _ok(s.get("max_constraint_residual")):
-            parts.append(f"max residual {s['max_constraint_residual']:.3g} m/s")
-        if _ok(s.get("cond_A")):
-            parts.append(f"cond(A) {s['cond_A']:.4g}")
+        parts = _present(s, (("max_constraint_residual", "max residual {:.3g} m/s"), ("cond_A", "cond(A) {:.4g}")))
         if parts:
             lines.append("  bridging constraint: " + ", ".join(parts))
-    tail = []
-    if s.get("steps") is not None:
-        tail.append(f"{s['steps']} steps")
-    if _ok(s.get("dt")):
-        tail.append(f"dt {engineering(s['dt'], 's')}")
-    if _ok(s.get("wall_time_s")):
-        tail.append(f"wall time {s['wall_time_s']:.1f} s")
+    tail = [f"{s['steps']} steps"] if s.get("steps") is not None else []
+    tail += _present(s, (("dt", None), ("wall_time_s", "wall time {:.1f} s")))
     if tail:
         lines.append("  " + ", ".join(tail))
     return lines
