@@ -327,6 +327,8 @@ def _cmd_check(a) -> int:
     check_output_dir(Path(scene.outputs.dir))
     est = cost.estimate(scene)
     scene, derived = resolve_scene(scene, progress=sys.stderr.isatty())
+    if scene.regions.auto_record:   # regions.dem = "auto" chose the models: estimate what will run
+        est = cost.estimate(scene)
     sys.stdout.write(scene.text)
     for line in derived:
         print(f"# derived: {line.replace('=', ' = ', 1)}", file=sys.stderr)
