@@ -41,6 +41,11 @@ def _all_times(run: dict, roles) -> float:
 _ROLE_NAMES = {"dem": "DEM", "cnem": "CNEM"}
 
 
+def _legend_outside(ax) -> None:
+    """The legend beside the axes, off the data."""
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
 def _scale(values: list[np.ndarray], unit: str) -> tuple[float, str]:
     """(factor, unit) with the SI prefix that reads best for the largest magnitude (m/s -> mm/s, m -> um)."""
     peak = max((float(np.nanmax(np.abs(v))) for v in values if v.size and np.isfinite(v).any()), default=0.0)
@@ -111,7 +116,7 @@ def _plot_checkpoints(run: dict, roles: list[str], quantity: str, unit: str, lab
         ax.set_title(panel, fontsize=10)
         ax.set_ylabel(f"{label} ({vunit})")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+        _legend_outside(ax)
     axes[-1].set_xlabel(f"time ({tunit})")
     fig.suptitle(title)
     _save(fig, path, out)
@@ -141,10 +146,10 @@ def _plot_energy(run: dict, roles: list[str], title: str, tf: tuple[float, str],
         ax.plot(t, mech, color="black", lw=1.6, label="total kinetic + internal")
     if np.any(work != 0):
         ax.plot(t, work, color="grey", lw=1.2, ls=":", label="external work")
-    ax.set_ylabel("energy [J]")
+    ax.set_ylabel("energy (J)")
     ax.set_title("energy budget (weighted model totals)", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncol=2, loc="best")
+    _legend_outside(ax)
     if has_parts:
         ax = axes[1]
         for r, e in en.models.items():
@@ -153,20 +158,21 @@ def _plot_energy(run: dict, roles: list[str], title: str, tf: tuple[float, str],
                 ax.plot(t, e["pure"], color=c, lw=1.2, label=f"{r} outside bridging zone")
             if e["overlap"] is not None:
                 ax.plot(t, e["overlap"], color=c, lw=1.2, ls="-.", label=f"{r} in bridging zone (weighted)")
-        ax.set_ylabel("energy [J]")
+        ax.set_ylabel("energy (J)")
         ax.set_title("kinetic + internal energy by region", fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
+        _legend_outside(ax)
     ax = axes[-1]
     if mech is not None:
         total = mech - work
         scale = max(abs(total[0]), float(np.max(mech)))
         if scale > 0:
             ax.plot(t, (total - total[0]) / scale, color="black", lw=1.2)
-    ax.set_ylabel("(E(t) − E(0)) / E_scale [–]")
-    ax.set_title("total energy relative to initial, E = Σ (kinetic + internal − external work)", fontsize=10)
+    ax.set_ylabel("(E(t) − E(0)) / E_scale")
+    ax.set_title("drift: E = Σ (kinetic + internal − external work), E_scale = max(|E(0)|, max kinetic + internal)",
+                 fontsize=10)
     ax.grid(alpha=0.3)
-    ax.set_xlabel(f"time [{tunit}]")
+    ax.set_xlabel(f"time ({tunit})")
     fig.suptitle(title)
     _save(fig, path, out)
 
@@ -198,11 +204,11 @@ def _plot_residual(run: dict, title: str, tf: tuple[float, str], path: Path, out
     cond = _finite_float(itf["attrs"].get("cond_A"))
     ax.set_title("bridging constraint residual" + (f" (cond(A) = {cond:.3g})" if cond is not None else ""),
                  fontsize=10)
-    ax.set_xlabel(f"time [{tunit}]")
-    ax.set_ylabel("max |constraint residual| [m/s]")
+    ax.set_xlabel(f"time ({tunit})")
+    ax.set_ylabel("max |constraint residual| (m/s)")
     ax.grid(alpha=0.3, which="both")
     if plotted:
-        ax.legend(fontsize=8)
+        _legend_outside(ax)
     fig.suptitle(title)
     _save(fig, path, out)
 
@@ -220,35 +226,42 @@ def _plot_free_end(run: dict, roles: list[str], title: str, tf: tuple[float, str
     text = run.get("scene") or next((run[r]["attrs"].get("scene") for r in roles if run[r]["attrs"].get("scene")), "")
     kind = loads_scene(text).load.kind
     factor, tunit = tf
-    fig = _new_figure(9, 4.2)
-    ax = fig.subplots()
-    plotted = False
+    curves = []
     for r in roles:
         d = _role_data(run, r)
         t = _array(d, "time")
         y = response_along_load(kind, _array(d, "free_end/displacement"), _array(d, "free_end/rotation"))
-        if t is None or y is None:
-            continue
-        n = min(len(t), len(y))
-        ax.plot(t[:n] / factor, y[:n], lw=1.2, label=f"{r} free end")
-        plotted = True
-    if not plotted:
+        if t is not None and y is not None:
+            n = min(len(t), len(y))
+            curves.append((r, t[:n], y[:n]))
+    if not curves:
         log.info("no free-end history: %s skipped", path.name)
         return
     unit = "rad" if m.get("response") == "rotation" else "m"
-    ref, ref_label = ((m["theory_u_mean"], "static theory") if m.get("theory_u_mean") is not None
-                      else (m["estimate_u_mean"], "1D estimate"))
-    ax.axhline(ref, color="k", ls="--", lw=1, label=f"{ref_label} {ref:.4g} {unit}")
+    vf, vunit = _scale([y for _, _, y in curves], unit)
+    fig = _new_figure(9.5, 4.2)
+    ax = fig.subplots()
+    for r, t, y in curves:
+        ax.plot(t / factor, y / vf, lw=1.2, color=_MODEL_COLOURS.get(r), label=f"{_ROLE_NAMES.get(r, r)} free end")
+    refs = []
+    if m.get("theory_u_mean_timoshenko") is not None:
+        refs.append((m["theory_u_mean_timoshenko"], "Timoshenko, static", "k", "--"))
+    if m.get("theory_u_mean") is not None:
+        refs.append((m["theory_u_mean"], "Euler-Bernoulli, static" if refs else "theory, static", "0.45", "--"))
+    elif m.get("estimate_u_mean") is not None:
+        refs.append((m["estimate_u_mean"], "1D estimate", "k", "--"))
     if m.get("u_mean") is not None:
-        ax.axhline(m["u_mean"], color="C3", ls=":", lw=1.2, label=f"time mean {m['u_mean']:.4g} {unit}")
+        refs.append((m["u_mean"], "time mean", "C3", ":"))
+    for v, lab, colour, ls in refs:
+        ax.axhline(v / vf, color=colour, ls=ls, lw=1.1, label=f"{lab} {v / vf:.4g} {vunit}")
     f0 = m.get("f0")
+    th_f0 = m.get("theory_f0_timoshenko") or m.get("theory_f0")
     ax.set_title(f"free-end {m.get('response', 'response')} along the load" +
-                 (f" (f0 = {f0:.5g} Hz" + (f", theory {m['theory_f0']:.5g} Hz)" if m.get("theory_f0") else ")")
-                  if f0 else ""), fontsize=10)
-    ax.set_xlabel(f"time [{tunit}]")
-    ax.set_ylabel(f"{m.get('response', 'response')} [{unit}]")
+                 (f" (f0 = {f0:.5g} Hz" + (f", theory {th_f0:.5g} Hz)" if th_f0 else ")") if f0 else ""), fontsize=10)
+    ax.set_xlabel(f"time ({tunit})")
+    ax.set_ylabel(f"{m.get('response', 'response')} ({vunit})")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    _legend_outside(ax)
     fig.suptitle(title)
     _save(fig, path, out)
 
@@ -290,9 +303,9 @@ def _plot_spacetime(run: dict, roles: list[str], title: str, path: Path, out: li
         xb = _finite_float(attrs.get(key))
         if xb is not None:
             ax.axvline(xb, color="black", ls="--", lw=1.0)
-    fig.colorbar(mesh, ax=ax, label="velocity [m/s]")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel(f"time [{tunit}]")
+    fig.colorbar(mesh, ax=ax, label="velocity (m/s)")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel(f"time ({tunit})")
     ax.set_title("space–time diagram of the velocity field" +
                  (" (dashed: bridging zone)" if _bridge_centre(run) is not None else ""), fontsize=10)
     fig.suptitle(title)
