@@ -188,3 +188,39 @@ def test_advise_regions_without_a_strength():
     w, c = reg["wall_dem"], reg["wall_cnem"]    # R = 2 mm: the cost model finds this DEM the cheaper one
     assert (f"{w / c:.3g} times cheaper than the full DEM" if w >= c else f"{c / w:.3g} times dearer than the full DEM") \
         in reg["lines"][0]
+
+
+def test_advise_regions_coupled_on_a_long_spall_bar(tmp_path, monkeypatch):
+    """An 80 mm spall bar with a 1.5 us rise, recorded until the reflected tension is ~20 mm back in (pre-run
+    ~4 s, 1 600 nodes): the DEM region from where that tension reaches half the strength, the zone below it,
+    and the cost model's figures, coupled cheaper than the full DEM (R = 0.15 mm: 42 000 particles)."""
+    from common.numerics.cost import estimate
+    from common.numerics.spall import spall_theory
+
+    monkeypatch.setenv("BDCOUPLE_CACHE", str(tmp_path))
+    sets = ["geometry.length=80mm", "time.duration=17.9us", "load.rise_time=1.5us", "cnem.h=1mm",
+            "dem.mean_radius=0.15mm"]
+    adv = advise("spall-bar", sets, coupling=False)
+    reg, s = adv.regions, adv.scene
+    ch = reg["choice"]
+    assert reg["model"] == "coupled" and len(ch.intervals) == 1
+    # 1D: the reflected pulse's front, rising to sigma0 over t_r, passes half the strength (sigma_t / 2) a time
+    # t_r sigma_t / (2 sigma0) after it starts; by the end T it is back c (T - L/c - that) from the free face
+    th = spall_theory(s.geometry.length, s.material.E, s.material.rho, s.load.magnitude, s.material.tensile_strength,
+                      s.load.pulse_duration, s.load.rise_time)
+    reach = th["c"] * (s.time.duration - s.geometry.length / th["c"]
+                       - s.load.rise_time * 0.5 * s.material.tensile_strength / s.load.magnitude)
+    # the profile is read at the node layers (h_C = 1 mm) and the 3D front's P-wave precursor runs ahead of the
+    # bar wave: two layer spacings (measured 1.2 mm deeper)
+    assert abs(ch.intervals[0][0] - (s.geometry.length - reach)) < 2 * s.cnem.h
+    assert ch.intervals[0][1] == pytest.approx(s.geometry.length)
+    assert ch.regions[0][0] == pytest.approx(ch.intervals[0][0] - ch.margin)
+    m = s.material
+    c_p = math.sqrt(m.E / m.rho * (1 - m.nu) / ((1 + m.nu) * (1 - 2 * m.nu)))
+    assert ch.margin == pytest.approx(c_p * s.load.rise_time, rel=1e-12)    # c_P t_r = 8.9 mm > 5 diameters (1.5 mm)
+    assert reg["dem_start"] == pytest.approx(ch.regions[0][0] - s.coupling.L_B)
+    w_auto = estimate(load_scene("spall-bar", ["model=coupled"] + sets + [f"regions.dem_start={reg['dem_start']!r}"]))
+    w_dem = estimate(load_scene("spall-bar", ["model=dem"] + sets))
+    assert w_auto.wall_s < w_dem.wall_s and reg["particles_auto"] == w_auto.particles < w_dem.particles
+    text = adv.text()
+    assert f"{w_auto.particles:,} particles" in text and f"{w_dem.wall_s / w_auto.wall_s:.3g} times cheaper than the full DEM" in text

@@ -191,11 +191,12 @@ def layout(regions, length: float, L_B: float, min_cnem: float, dem_lead: float 
 
 def cheapest(lay: Layout, wall_coupled: float, wall_dem: float) -> Layout:
     """The cheaper of two layouts that both hold the regions: the coupled ``lay`` and the full DEM, by their
-    estimated wall times (s; :func:`common.numerics.cost.estimate`). A continuum finer than the particles
-    it replaces costs more than they do; then the full DEM is the cheaper answer."""
+    estimated wall times (s; :func:`common.numerics.cost.estimate`). A continuum as fine as the particles,
+    or a run too short for the coupling's set-up and per-step overheads to pay, makes the full DEM the
+    cheaper answer."""
     if lay.model != "coupled" or wall_coupled <= wall_dem:
         return lay
     return Layout("dem", None, (0.0, lay.dem_span[1]), lay.regions, lay.notes + [
         f"the coupled layout (regions.dem_start = {lay.dem_start * 1e3:.4g} mm) is estimated at {wall_coupled:.3g} s, "
-        f"{wall_coupled / wall_dem:.3g} times the full DEM's {wall_dem:.3g} s (its continuum costs more than the "
-        f"particles it replaces): the full DEM"])
+        f"{wall_coupled / wall_dem:.3g} times the full DEM's {wall_dem:.3g} s (the continuum, the coupling and their "
+        f"set-up cost more than the particles they spare): the full DEM"])
