@@ -246,6 +246,9 @@ def advise(name: str, overrides: list[str] | None = None, *, check: bool = False
         adv.lines += reg["lines"]
     if not coupling:
         return adv
+    if reg and reg.get("model") in ("cnem", "dem"):
+        adv.lines.append(f"the coupling parameters of the coupled scene as given (regions.dem = auto would run the "
+                         f"full {reg['model'].upper()}):")
     adv.lines.append(f"coupling parameters for {scene.name} (h_D = mean radius {_mm(scene.dem.mean_radius)}, "
                      f"h_C = {_mm(scene.cnem.h)}, zone [{_mm(scene.bridge[0])}, {_mm(scene.bridge[1])}]):")
     adv.lines += ["  " + s for s in lines]
