@@ -36,7 +36,7 @@ from common.numerics import auto_region as ar
 
 log = logging.getLogger(__name__)
 
-RECORD_VERSION = "auto-region-2"   # bump when the pre-run or the record changes: part of the cache key
+RECORD_VERSION = "auto-region-3"   # bump when the pre-run or the record changes: part of the cache key
 
 
 @dataclass
@@ -159,6 +159,7 @@ class Choice:
     first_x: float | None = None      # where, m
     prerun: dict = field(default_factory=dict)
     nodes: dict = field(default_factory=dict)   # per-node x, peak (the criterion field)
+    section: dict = field(default_factory=dict)  # per layer x, peak and first time >= 1 of the section mean
 
     def statement(self) -> str:
         pct = f"{100 * self.peak:.3g} %"
@@ -234,7 +235,10 @@ def choose_from(pre: PreRun, scene: Scene) -> Choice:
                   float(first[j]) if j is not None else None, float(pre.x[j, 0]) if j is not None else None,
                   {"dt": pre.dt, "steps": pre.steps, "wall_s": pre.wall_s, "nodes": int(pre.x.shape[0]),
                    "estimated_wall_s": walls},
-                  {"x": np.round(pre.x, 7).tolist(), "peak": [float(f"{v:.6g}") for v in pre.peak]})
+                  {"x": np.round(pre.x, 7).tolist(), "peak": [float(f"{v:.6g}") for v in pre.peak]},
+                  {"x": pre.mean_x.tolist(), "peak": pre.mean_peak.tolist(),
+                   "first": [None if math.isnan(v) else float(v) for v in pre.mean_first]}
+                  if pre.mean_x is not None else {})
 
 
 def cache_dir() -> Path:

@@ -177,6 +177,8 @@ def test_run_writes_the_record_and_regions_png(tmp_path, monkeypatch):
     assert code == 0
     rec = json.loads((run_dir / RECORD_NAME).read_text())
     assert rec["model"] == "cnem" and len(rec["nodes"]["peak"]) == len(rec["nodes"]["x"]) > 100
+    # the section mean never exceeds the layer's largest node
+    assert max(rec["section"]["peak"]) <= rec["peak"] + 1e-12 and len(rec["section"]["x"]) == len(rec["layers_x"])
     s = summarize(run_dir)
     assert s["model"] == "cnem" and s["auto_region_model"] == "cnem" and s["auto_region_peak"] == rec["peak"]
     assert s["auto_regions"] == [] and (run_dir / "report" / "regions.png").stat().st_size > 10_000

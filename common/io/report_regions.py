@@ -5,7 +5,8 @@ the scene's ``regions.auto_record``; ``bdcouple run`` copies it into the run fol
 :data:`RECORD_NAME` (:func:`store_record`), so the run keeps the criterion field (``nodes``: every
 CNEM node's position and peak criterion ratio) and the choice (``layers_x``/``layers_peak``: the
 profile along x, ``intervals`` over the threshold, ``regions`` widened, ``model``, ``dem_start``,
-``notes``). :func:`region_metrics` gives the summary's ``auto_region_*`` keys, with the bonds the
+``notes``; ``section``: each layer's section-mean peak and first time at the strength).
+:func:`region_metrics` gives the summary's ``auto_region_*`` keys, with the bonds the
 run broke outside the regions when its DEM can break; :func:`plot_regions` draws the profile, the
 threshold, the regions, the DEM's pure part and the broken bonds' x.
 """
