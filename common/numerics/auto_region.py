@@ -37,7 +37,6 @@ and the full DEM, :func:`cheapest` keeps the one the cost model estimates cheape
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
