@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.io.report_plots import _scale, checkpoint_panels
+from common.io.report_plots import checkpoint_panels, scale
 
 
 def _role(names, positions, seed):
@@ -36,7 +36,7 @@ def test_a_full_model_shows_one_slab_once():
     assert all(len(cps) == 1 for _, cps in panels)
 
 
-def test_engineering_scale():
-    assert _scale([np.array([0.02, -0.03])], "m/s") == (1e-3, "mm/s")
-    assert _scale([np.array([5e-4])], "m") == (1e-6, "µm")
-    assert _scale([np.array([2.0])], "m/s") == (1.0, "m/s")
+def test_engineeringscale():
+    assert scale([np.array([0.02, -0.03])], "m/s") == (1e-3, "mm/s")
+    assert scale([np.array([5e-4])], "m") == (1e-6, "µm")
+    assert scale([np.array([2.0])], "m/s") == (1.0, "m/s")

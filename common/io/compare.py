@@ -20,7 +20,9 @@ import numpy as np
 from common.errors import BdcoupleError, UsageError
 from common.io.figures import new_figure, save, time_unit
 from common.io.report_data import array, jsonable, role_data, run_label, run_scene
+from common.io.report_plots import AXIAL, checkpoint_panels, checkpoint_quantities, scale
 from common.io.results import read_run
+from common.io.summary_text import engineering
 from common.numerics.histories import rel_l2
 
 # roles whose free end / check points stand for the run, in order of preference (the DEM holds the
@@ -28,20 +30,14 @@ from common.numerics.histories import rel_l2
 _ROLES = ("dem", "cnem")
 
 
-def _checkpoints(run: dict) -> dict[str, tuple[float | None, np.ndarray, np.ndarray, str]]:
-    """name -> (x, t, axial velocity, role) of every check point of the run (first role holding it)."""
+def _checkpoints(run: dict, quantity: str) -> dict[str, tuple[float | None, np.ndarray, np.ndarray, str]]:
+    """place -> (x, t, history of ``quantity``, role): the check points by place ("x = 25 mm"), the DEM's
+    record where both models have one there (a check point is compared with the one at the same x)."""
     out: dict[str, tuple[float | None, np.ndarray, np.ndarray, str]] = {}
-    for role in _ROLES:
-        d = role_data(run, role)
-        t, v = array(d, "time"), array(d, "checkpoints/velocity")
-        if d is None or t is None or v is None or "checkpoints/names" not in d:
-            continue
-        names = [n.decode() if isinstance(n, bytes) else str(n) for n in d["checkpoints/names"]]
-        pos = array(d, "checkpoints/position")
-        n = min(len(t), v.shape[0])
-        for i, name in enumerate(names):
-            if name not in out:
-                out[name] = (None if pos is None else float(pos[i]), t[:n], v[:n, i], role)
+    for _, cps in checkpoint_panels(run, list(_ROLES), quantity):
+        cp = cps[0]
+        key = f"x = {1e3 * cp.position:.4g} mm" if cp.position is not None else cp.name
+        out[key] = (cp.position, cp.time, cp.values, cp.role)
     return out
 
 
@@ -71,8 +67,9 @@ def _load(run_dir: Path) -> dict[str, Any]:
     scene = run_scene(run)
     s = summarize(run_dir)
     fe = _free_end(run, scene)
+    roles = [r for r in _ROLES if role_data(run, r) is not None]
     return {"dir": run_dir, "label": run_label(run, run_dir), "summary": s, "scene": scene, "free_end": fe,
-            "checkpoints": _checkpoints(run),
+            "run": run, "quantity": checkpoint_quantities(run, roles)[0],
             "response": (s.get("response") or "response") if fe is not None else None}
 
 
@@ -95,12 +92,16 @@ def compare(run_dirs: list[Path]) -> dict[str, Any]:
         raise UsageError("compare needs at least two run folders (the first is the reference)")
     runs = [_load(p) for p in run_dirs]
     ref = runs[0]
+    # the check points' quantity along the load where every run records it, else their axial velocity
+    quantity = ref["quantity"] if all(r["quantity"] == ref["quantity"] for r in runs) else AXIAL[0]
+    for r in runs:
+        r["checkpoints"] = _checkpoints(r.pop("run"), quantity[0])
     shared = [n for n in ref["checkpoints"] if all(n in r["checkpoints"] for r in runs[1:])]
     use_free_end = all(r["free_end"] is not None for r in runs)
     if use_free_end:
         basis, basis_name = None, f"free-end {ref['response']}"
     elif shared:
-        basis, basis_name = shared[0], f"check point {shared[0]} (axial velocity)"
+        basis, basis_name = shared[0], f"check point at {shared[0][4:]} ({quantity[2]})"
     else:
         raise UsageError("the runs share neither a free-end history nor a check point: nothing to compare")
     rows = []
@@ -119,7 +120,8 @@ def compare(run_dirs: list[Path]) -> dict[str, Any]:
             "checkpoint_rel_l2": {n: (0.0 if r is ref else rel_l2(*r["checkpoints"][n][1:3], *ref["checkpoints"][n][1:3]))
                                   for n in shared},
         })
-    result = jsonable({"reference": str(ref["dir"]), "basis": basis_name, "shared_checkpoints": shared, "rows": rows})
+    result = jsonable({"reference": str(ref["dir"]), "basis": basis_name, "shared_checkpoints": shared, "rows": rows,
+                       "checkpoint_quantity": quantity[0], "checkpoint_unit": quantity[1]})
     result["_runs"] = runs  # for plot(); public() leaves it out
     return result
 
@@ -135,20 +137,12 @@ def format_table(result: dict) -> str:
     lines += [head, "-" * len(head)]
     for row in result["rows"]:
         name = Path(row["run"]).name[:38]
-        lines.append(f"{name:<38} {str(row['model'] or '–'):<8} {_fmt(row['u_mean'], '.5g'):>12} "
+        u = "–" if row["u_mean"] is None else engineering(row["u_mean"], "rad" if "rotation" in result["basis"] else "m")
+        lines.append(f"{name:<38} {str(row['model'] or '–'):<8} {u:>12} "
                      f"{_fmt(row['f0'], '.2f'):>10} {_fmt(None if row['rel_l2'] is None else 100 * row['rel_l2'], '.3f', ' %'):>9} "
                      f"{_fmt(row['u_mean_diff_pct'], '+.3f', ' %'):>9} {_fmt(row['f0_diff_pct'], '+.3f', ' %'):>8} "
                      f"{_fmt(row['wall_time_s'], '.1f', ' s'):>8}")
     return "\n".join(lines) + "\n"
-
-
-def _engineering(values: list[np.ndarray], rotation: bool) -> tuple[float, str]:
-    peak = max((float(np.max(np.abs(v))) for v in values if v.size), default=0.0)
-    base = "rad" if rotation else "m"
-    for factor, prefix in ((1.0, ""), (1e-3, "m"), (1e-6, "µ"), (1e-9, "n")):
-        if peak >= factor:
-            return factor, prefix + base
-    return 1e-9, "n" + base
 
 
 def plot(result: dict, path: Path) -> Path:
@@ -157,13 +151,9 @@ def plot(result: dict, path: Path) -> Path:
     panels: list[tuple[str | None, str]] = []
     if runs[0]["free_end"] is not None and all(r["free_end"] is not None for r in runs):
         panels.append((None, f"free end, {runs[0]['response']} along the load"))
-    seen = set()
-    for name in result["shared_checkpoints"]:  # one panel per place and model (the overlap's two names at one x
-        x, _, _, role = runs[0]["checkpoints"][name]  # in a full model are one slab)
-        if (x, role) in seen:
-            continue
-        seen.add((x, role))
-        panels.append((name, f"x = {1e3 * x:.4g} mm, axial velocity, {role}" if x is not None else f"{name}, {role}"))
+    for name in result["shared_checkpoints"]:  # one panel per place
+        role = runs[0]["checkpoints"][name][3]
+        panels.append((name, f"{name}, {result['checkpoint_quantity'].replace('_', ' ')} ({role} of the reference)"))
     t_max = max(float(np.max(_history(r, panels[0][0])[0])) for r in runs)
     tf, tunit = time_unit(t_max)
     fig = new_figure(9, 2.6 + 2.4 * len(panels))
@@ -171,7 +161,8 @@ def plot(result: dict, path: Path) -> Path:
     for ax, (name, title) in zip(axes, panels):
         hs = [_history(r, name) for r in runs]
         rotation = name is None and runs[0]["response"] == "rotation"
-        vf, vunit = ((1.0, "m/s") if name is not None else _engineering([h[1] for h in hs], rotation))
+        vf, vunit = scale([h[1] for h in hs], ("rad" if rotation else "m") if name is None
+                          else result["checkpoint_unit"])
         for i, (r, h) in enumerate(zip(runs, hs)):
             lab = Path(r["dir"]).name + (" (reference)" if i == 0 else f", rel L2 {100 * rel_l2(*h, *hs[0]):.2f} %")
             ax.plot(h[0] / tf, h[1] / vf, lw=1.6 if i == 0 else 1.1, ls="-" if i == 0 else "--", label=lab)

@@ -46,7 +46,7 @@ def _legend_outside(ax) -> None:
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
 
 
-def _scale(values: list[np.ndarray], unit: str) -> tuple[float, str]:
+def scale(values: list[np.ndarray], unit: str) -> tuple[float, str]:
     """(factor, unit) with the SI prefix that reads best for the largest magnitude (m/s -> mm/s, m -> um)."""
     peak = max((float(np.nanmax(np.abs(v))) for v in values if v.size and np.isfinite(v).any()), default=0.0)
     for factor, prefix in ((1.0, ""), (1e-3, "m"), (1e-6, "µ"), (1e-9, "n")):
@@ -84,16 +84,16 @@ _LOAD_QUANTITIES = {  # the check points' record of what each load drives: (data
                    ("transverse_displacement", "m", "transverse displacement")),
     "torque": (("rotation_rate", "rad/s", "rotation rate about x"), ("rotation", "rad", "rotation about x")),
 }
-_AXIAL = (("velocity", "m/s", "axial velocity"), ("displacement", "m", "axial displacement"))
+AXIAL = (("velocity", "m/s", "axial velocity"), ("displacement", "m", "axial displacement"))
 
 
-def _checkpoint_quantities(run: dict, roles: list[str]):
+def checkpoint_quantities(run: dict, roles: list[str]):
     """The two check-point quantities to plot: along the load where the files hold them, else axial."""
     scene = run_scene(run)
     q = _LOAD_QUANTITIES.get(scene.load.kind) if scene is not None else None
     if q and all(f"checkpoints/{q[0][0]}" in (_role_data(run, r) or {}) for r in roles):
         return q
-    return _AXIAL
+    return AXIAL
 
 
 def _plot_checkpoints(run: dict, roles: list[str], quantity: str, unit: str, label: str,
@@ -108,7 +108,7 @@ def _plot_checkpoints(run: dict, roles: list[str], quantity: str, unit: str, lab
     fig = _new_figure(9.5, 1.0 + 2.1 * len(curves))
     axes = fig.subplots(len(curves), 1, sharex=True, squeeze=False)[:, 0]
     factor, tunit = tf
-    vf, vunit = _scale([cp.values for _, cps in curves for cp in cps], unit)
+    vf, vunit = scale([cp.values for _, cps in curves for cp in cps], unit)
     for ax, (panel, cps) in zip(axes, curves):
         for cp in cps:
             ax.plot(cp.time / factor, cp.values / vf, color=_MODEL_COLOURS.get(cp.role), lw=1.1,
@@ -238,7 +238,7 @@ def _plot_free_end(run: dict, roles: list[str], title: str, tf: tuple[float, str
         log.info("no free-end history: %s skipped", path.name)
         return
     unit = "rad" if m.get("response") == "rotation" else "m"
-    vf, vunit = _scale([y for _, _, y in curves], unit)
+    vf, vunit = scale([y for _, _, y in curves], unit)
     fig = _new_figure(9.5, 4.2)
     ax = fig.subplots()
     for r, t, y in curves:
@@ -351,7 +351,7 @@ def make_plots(run_dir, out_dir=None) -> list[Path]:
     out: list[Path] = []
     # the check points' motion along the load: axial for an axial load, y for a transverse one, the rotation
     # about x for a torque (the axial record of those is the coupling's noise floor); older files: axial
-    (rate, rate_unit, rate_label), (value, value_unit, value_label) = _checkpoint_quantities(run, roles)
+    (rate, rate_unit, rate_label), (value, value_unit, value_label) = checkpoint_quantities(run, roles)
     _plot_checkpoints(run, roles, rate, rate_unit, rate_label, title, tf, out_dir / "checkpoint_velocity.png", out)
     _plot_checkpoints(run, roles, value, value_unit, value_label, title, tf,
                       out_dir / "checkpoint_displacement.png", out)
