@@ -122,6 +122,21 @@ def _plot_checkpoints(run: dict, roles: list[str], quantity: str, unit: str, lab
     _save(fig, path, out)
 
 
+def _model_curves(ax, t, en, parts) -> None:
+    """Each model's energy parts (key, line style, label) in its colour."""
+    for r, e in en.models.items():
+        for key, ls, label in parts:
+            if e[key] is not None:
+                ax.plot(t, e[key], color=_MODEL_COLOURS.get(r), lw=1.2, ls=ls, label=f"{r} {label}")
+
+
+def _energy_axes(ax, title: str) -> None:
+    ax.set_ylabel("energy (J)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    _legend_outside(ax)
+
+
 def _plot_energy(run: dict, roles: list[str], title: str, tf: tuple[float, str], path: Path, out: list[Path]) -> None:
     en = _energy(run, roles) if roles else None
     if en is None:
@@ -134,34 +149,18 @@ def _plot_energy(run: dict, roles: list[str], title: str, tf: tuple[float, str],
     fig = _new_figure(9, 2.6 * nrows + 0.8)
     axes = fig.subplots(nrows, 1, sharex=True, squeeze=False)[:, 0]
     ax = axes[0]
-    for r, e in en.models.items():
-        c = _MODEL_COLOURS.get(r)
-        if e["kinetic"] is not None:
-            ax.plot(t, e["kinetic"], color=c, lw=1.2, label=f"{r} kinetic")
-        if e["internal"] is not None:
-            ax.plot(t, e["internal"], color=c, lw=1.2, ls="--", label=f"{r} internal")
+    _model_curves(ax, t, en, (("kinetic", "-", "kinetic"), ("internal", "--", "internal")))
     mech = en.total_mechanical()
     work = en.external_work()
     if mech is not None:
         ax.plot(t, mech, color="black", lw=1.6, label="total kinetic + internal")
     if np.any(work != 0):
         ax.plot(t, work, color="grey", lw=1.2, ls=":", label="external work")
-    ax.set_ylabel("energy (J)")
-    ax.set_title("energy budget (weighted model totals)", fontsize=10)
-    ax.grid(alpha=0.3)
-    _legend_outside(ax)
+    _energy_axes(ax, "energy budget (weighted model totals)")
     if has_parts:
-        ax = axes[1]
-        for r, e in en.models.items():
-            c = _MODEL_COLOURS.get(r)
-            if e["pure"] is not None:
-                ax.plot(t, e["pure"], color=c, lw=1.2, label=f"{r} outside bridging zone")
-            if e["overlap"] is not None:
-                ax.plot(t, e["overlap"], color=c, lw=1.2, ls="-.", label=f"{r} in bridging zone (weighted)")
-        ax.set_ylabel("energy (J)")
-        ax.set_title("kinetic + internal energy by region", fontsize=10)
-        ax.grid(alpha=0.3)
-        _legend_outside(ax)
+        _model_curves(axes[1], t, en, (("pure", "-", "outside bridging zone"),
+                                       ("overlap", "-.", "in bridging zone (weighted)")))
+        _energy_axes(axes[1], "kinetic + internal energy by region")
     ax = axes[-1]
     if mech is not None:
         total = mech - work
