@@ -96,6 +96,14 @@ def _path_str(path: tuple) -> str:
     return "msg" + "".join(f"[{k!r}]" for k in path)
 
 
+def _charge(budget: list, nbytes: int, max_bytes: int, path) -> None:
+    """Add an array's bytes to the message's budget; CodecError once the arrays exceed max_bytes."""
+    budget[0] += nbytes
+    if budget[0] > max_bytes:
+        raise CodecError(f"message too large: arrays alone are {budget[0]} bytes "
+                         f"(at {_path_str(path)}), limit is {max_bytes} bytes")
+
+
 def _check(obj: Any, path: tuple, depth: int, budget: list[int], max_bytes: int) -> None:
     """Validate ``obj`` recursively; raise CodecError naming type and key path.
 
@@ -106,12 +114,7 @@ def _check(obj: Any, path: tuple, depth: int, budget: list[int], max_bytes: int)
     if t in _PLAIN_LEAVES:
         return
     if t is np.ndarray and obj.dtype in _ENC_PREFIX:  # fast path: the usual payload
-        budget[0] += obj.nbytes
-        if budget[0] > max_bytes:
-            raise CodecError(
-                f"message too large: arrays alone are {budget[0]} bytes "
-                f"(at {_path_str(path)}), limit is {max_bytes} bytes"
-            )
+        _charge(budget, obj.nbytes, max_bytes, path)
         return
     if t is int:
         if not _INT_MIN <= obj <= _INT_MAX:
@@ -146,12 +149,7 @@ def _check(obj: Any, path: tuple, depth: int, budget: list[int], max_bytes: int)
                 f"unsupported array dtype {obj.dtype} at {_path_str(path)}; "
                 f"allowed: {', '.join(str(d) for d in SUPPORTED_DTYPES.values())}"
             )
-        budget[0] += obj.nbytes
-        if budget[0] > max_bytes:
-            raise CodecError(
-                f"message too large: arrays alone are {budget[0]} bytes "
-                f"(at {_path_str(path)}), limit is {max_bytes} bytes"
-            )
+        _charge(budget, obj.nbytes, max_bytes, path)
         return
     if isinstance(obj, (str, bytes, bytearray)):  # subclasses, e.g. numpy.str_ / numpy.bytes_
         return
