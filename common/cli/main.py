@@ -48,7 +48,9 @@ EPILOG = """examples:
 
 exit codes: 0 done; 1 an error; 2 a bad scene, option or name (nothing started); 3 transport
 (a message, a timeout); 4 a process died or stopped the run; 5 the solver (unstable, singular);
-6 --resume: no checkpoint all the processes completed; 7 --resume: another scene; 130 interrupted (ctrl-C)
+6 --resume: no checkpoint all the processes completed; 7 --resume: another scene; 8 the run folder could
+not be written while the run ran (no space left, read-only; an unwritable or full folder found before the
+start is 2); 130 interrupted (ctrl-C)
 """
 
 
