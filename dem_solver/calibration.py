@@ -103,7 +103,6 @@ packing is cached there too), else ``$BDCOUPLE_CACHE``, else
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -120,7 +119,7 @@ from tqdm import tqdm
 
 from common.errors import BdcoupleError
 from dem_solver import packing as _packing
-from dem_solver.keyed_json import read_keyed, write_keyed
+from dem_solver.keyed_json import CachedRecord, read_keyed, write_keyed
 # the specimen's names, importable from here too
 from dem_solver.tension_specimen import (ASPECT, GAUGE_MARGIN, LATERAL_MARGIN, SIDE, SLAB, STRAIN,  # noqa: F401
                                         TensionResult, TensionSpecimen, largest_bonded_cluster, nested_dissection,
@@ -181,7 +180,7 @@ class SampleFit:
 
 
 @dataclass(frozen=True)
-class Calibration:
+class Calibration(CachedRecord):
     """Calibrated bond parameters and how they were obtained (SI units).
 
     Attributes
@@ -229,11 +228,6 @@ class Calibration:
     def seeds(self) -> tuple[int, ...]:
         """Seeds of the fitting samples."""
         return tuple(smp.seed for smp in self.samples)
-
-    def to_json(self) -> dict:
-        d = dataclasses.asdict(self)
-        d.pop("from_cache")
-        return d
 
     @classmethod
     def from_json(cls, d: dict) -> "Calibration":

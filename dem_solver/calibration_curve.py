@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from common.errors import SceneError
 from dem_solver import calibration as _cal
-from dem_solver.keyed_json import read_keyed, write_keyed
+from dem_solver.keyed_json import CachedRecord, read_keyed, write_keyed
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ DEFAULT_SAMPLES = 3
 
 
 @dataclass(frozen=True)
-class CalibrationCurve:
+class CalibrationCurve(CachedRecord):
     """nu(r_mu) and E/E_mu(r_mu) of one packing family, sample means over ``n_samples`` packings.
 
     Attributes: r_mu, nu, ratio (k,) (ratio = E / E_mu, dimensionless; r_mu increasing, nu
@@ -113,11 +113,6 @@ class CalibrationCurve:
         s = np.log(np.asarray(self.r_mu))
         root = brentq(lambda v: float(f_nu(v)) - nu, s[0], s[-1], xtol=1e-12, rtol=4 * np.finfo(float).eps)
         return float(E / f_ratio(root)), float(math.exp(root))
-
-    def to_json(self) -> dict:
-        d = dataclasses.asdict(self)
-        d.pop("from_cache")
-        return d
 
     @classmethod
     def from_json(cls, d: dict) -> "CalibrationCurve":

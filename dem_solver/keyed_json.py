@@ -2,6 +2,7 @@
 every input, so that a file is used only for exactly what it was computed for."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -39,3 +40,12 @@ def write_keyed(path: Path, key: dict, section: str, value: dict, what: str) -> 
         os.replace(tmp, path)
     except OSError as exc:
         log.warning("could not write the %s cache %s: %s", what, path, exc)
+
+
+class CachedRecord:
+    """Mixin of a cached dataclass with a ``from_cache`` flag: its JSON is every field but that flag."""
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("from_cache")
+        return d
