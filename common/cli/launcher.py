@@ -15,6 +15,7 @@ killed by SIGKILL.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
 import shutil
@@ -29,7 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.errors import BdcoupleError, CodecError, ParticipantDied, ProtocolError, RunSizeError, SceneError
-from common.io.results import read_results, repair_results, write_run_index
+from common.io.results import (OutputError, describe_filesystem, read_results, release_reserve, repair_results,
+                                reserve_path, write_run_index)
 from common.io.scene import Scene, loads_scene
 from common.runtime.participant import LAUNCHER_PID_ENV
 from common.transport import protocol as P
@@ -80,6 +82,10 @@ def new_run_id(scene: Scene) -> str:
 
 
 MAX_NAME_BYTES = 255  # a folder name's limit on the usual file systems
+# free bytes a run folder's file system must have for a run to start: the smallest run's files
+# (chain1d-step over 2 us: dem.h5 261 kB, cnem.h5 253 kB, interface.h5 135 kB, run.h5 7 kB - their
+# chunks and headers) and the reserve each process sets aside to close its file on a full disk
+MIN_FREE_BYTES = 2**20
 
 
 def check_output_dir(path: Path, field: str = "outputs.dir") -> None:
@@ -102,13 +108,19 @@ def check_output_dir(path: Path, field: str = "outputs.dir") -> None:
         if long:
             raise SceneError(field, str(path), f"folder names of at most {MAX_NAME_BYTES} bytes")
         os.rmdir(tempfile.mkdtemp(prefix=".bdcouple-write-check-", dir=probe))
+        st = os.statvfs(probe)
     except OSError as exc:
+        code = f" ({errno.errorcode[exc.errno]})" if exc.errno in errno.errorcode else ""
         raise SceneError(field, str(path), f"a folder the run can create and write ({probe}: "
-                         f"{exc.strerror or exc})") from None
+                         f"{exc.strerror or exc}{code})") from None
+    if st.f_bavail * st.f_frsize < MIN_FREE_BYTES:  # a full disk: what the smallest run writes does not fit
+        raise SceneError(field, str(path), f"a folder on a file system with room for the run's files (at least "
+                         f"{MIN_FREE_BYTES // 1024} KiB free; the {describe_filesystem(probe)}: no space left, ENOSPC)")
 
 
 #: what a run leaves in its folder, removed before a run replaces another (``--force``)
-RUN_FILES = ("run.h5", "scene.toml", *(f"{r}.h5" for r in P.ROLES), *(f"logs/{r}.log" for r in P.ROLES))
+RUN_FILES = ("run.h5", "scene.toml", *(f"{r}.h5" for r in P.ROLES), *(f"logs/{r}.log" for r in P.ROLES),
+             *(reserve_path(f"{r}.h5").as_posix() for r in P.ROLES))
 
 
 def check_run_dir(run_dir: Path, force: bool = False) -> None:
@@ -191,7 +203,17 @@ def describe_exit(code: int) -> str:
             return f"killed by signal {-code}"
     if code - 128 in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):  # a participant's clean stop on a signal
         return f"stopped by {signal.Signals(code - 128).name} (exit code {code})"
+    if code == OutputError.exit_code:
+        return f"could not write its results (exit code {code})"
     return f"exit code {code}"
+
+
+def _output_failure(c: Child) -> str | None:
+    """The OutputError a process logged before it exited with its code (the file, the error, the disk)."""
+    for line in reversed(c.tail(40).splitlines()):
+        if "cannot " in line and " on the " in line:
+            return line[line.index("cannot "):]
+    return None
 
 
 def process_state(pid: int) -> str | None:
@@ -400,14 +422,19 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
     resumed = {} if resume is None else {"resumed_from_step": int(resume.step)}
     if replace:
         clear_run_dir(run_dir)
+    existed = run_dir.exists()
     try:
         (run_dir / "logs").mkdir(parents=True, exist_ok=True)
         scene_path.write_text(scene.text, encoding="utf-8")
         write_run_index(run_dir, {role: f"{role}.h5" for role in scene.roles}, scene.text,
                         {**run_attributes(scene, run_id, 0.0, None), "status": "running", **resumed})
     except (OSError, BdcoupleError) as exc:
+        if resume is None:  # nothing started: nothing left behind that a report would take for a run
+            for name in ("run.h5", "scene.toml", "logs", *([] if existed else ["."])):
+                with contextlib.suppress(OSError):
+                    (run_dir / name).rmdir() if name in ("logs", ".") else (run_dir / name).unlink()
         raise SceneError("outputs.dir", str(run_dir), f"a folder the run can create and write "
-                         f"({getattr(exc, 'strerror', None) or exc})") from None
+                         f"({getattr(exc, 'strerror', None) or exc}; the {describe_filesystem(run_dir)})") from None
     leader_port = free_tcp_port()
     endpoint = local_endpoint(leader_port)
     leader = "interface" if scene.model == "coupled" else scene.roles[0]
@@ -499,6 +526,8 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
     attrs = run_attributes(scene, run_id, wall, failed)
     attrs.update(resumed)
     attrs["dropped_messages"] = dropped  # the launcher's (each process's are in its file)
+    if failed is not None and failed.proc.returncode == OutputError.exit_code:
+        why = f"{why}: {_output_failure(failed) or 'see its log'}"
     if failed is not None:
         attrs["failure"] = why
     if interrupted is not None:
@@ -516,6 +545,10 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
     if invalid is not None:
         log.error("%s: stopped the run", invalid[1])
         return ProtocolError.exit_code, run_dir
+    if failed is not None and failed.proc.returncode == OutputError.exit_code:
+        log.error("participant '%s' %s; stopped the others. Its log (%s) ends with:\n%s",
+                  failed.role, why, failed.log_path, failed.tail())
+        return OutputError.exit_code, run_dir
     if failed is not None:
         log.error("participant '%s' failed (%s); stopped the others. Its log (%s) ends with:\n%s",
                   failed.role, why, failed.log_path, failed.tail())
@@ -565,6 +598,8 @@ def repair_files(run_dir: Path, children: list[Child]) -> None:
     flush) and give it a ``status``. Files closed by their writers are left as they are."""
     for c in children:
         path = run_dir / f"{c.role}.h5"
+        if c.proc.returncode is not None:  # a killed writer's reserve: room for its repair and run.h5
+            release_reserve(path)
         if path.exists() and c.proc.returncode is not None:
             try:
                 repaired = repair_results(path, f"{c.role} {describe_exit(c.proc.returncode)} before closing its file")

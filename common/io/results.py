@@ -43,6 +43,14 @@ flags -- the job of the ``h5clear`` tool -- in a temporary copy (the
 superblock v2/v3 flags byte and its Jenkins lookup3 checksum) and reads the
 copy, with a warning, since such a file was never guaranteed consistent.
 The original file is never modified by a reader.
+
+A full disk (or a folder gone read-only) makes a write fail: h5py raises
+RuntimeError or OSError, which :class:`ResultFile` turns into
+:class:`OutputError` (exit code 8) naming the file, the system's error
+(``ENOSPC``) and the file system. No more rows are written; :meth:`ResultFile.close`
+gives back the room set aside beside the file (:data:`RESERVE_BYTES`), in which
+HDF5 closes it, every series is cut to its committed rows and the status is
+written, so the file opens with a plain h5py (``tests/test_output_folders.py``).
 """
 from __future__ import annotations
 
@@ -50,6 +58,7 @@ import contextlib
 import json
 import logging
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -67,6 +76,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "ResultsError",
+    "OutputError",
     "ResultFile",
     "write_run_index",
     "read_results",
@@ -99,6 +109,114 @@ _RESERVED_NAMES = frozenset({"attrs", "dataset_attrs"})
 
 class ResultsError(BdcoupleError):
     """A results file cannot be written or read as asked (bad name, shape, order of calls, corrupt file)."""
+
+
+class OutputError(ResultsError):
+    """The run folder cannot take a results file's writes: no space left (ENOSPC), a read-only or
+    removed folder, a quota. The message names the file, the error and the file system (its mount
+    point, type and free space). Exit code 8: the run stopped on its output, not on its physics."""
+
+    exit_code = 8
+
+
+#: bytes set aside beside each results file (``.<name>.reserve``, made with ``posix_fallocate``) and
+#: given back when a write fails or the file closes: room for HDF5 to write the dirty chunk and
+#: metadata it holds and to close the file, and for the final ``status``, on a full disk. Without it a
+#: file that cannot be closed is left with its status flags set and its end of allocation beyond the
+#: end of the file (unreadable, even by a cleared copy), and HDF5 crashes (SIGSEGV) in its exit
+#: handler when it tries again. One chunk (:data:`_CHUNK_BYTES`) plus the metadata of a flush.
+RESERVE_BYTES = 128 * 2**10
+
+
+def reserve_path(path: str | os.PathLike) -> Path:
+    """The reserve file of the results file ``path``."""
+    p = Path(path)
+    return p.parent / f".{p.name}.reserve"
+
+
+def _errno_of(exc: BaseException) -> int | None:
+    """The system's errno of a failed write: the one HDF5 puts in its message if there is one (h5py
+    raises RuntimeError for a failed flush: "... errno = 28, error message = 'No space left on
+    device' ...", and its OSError's errno may be HDF5's own), else the OSError's."""
+    m = re.search(r"errno = (\d+)", str(exc))
+    if m:
+        return int(m.group(1))
+    return exc.errno if isinstance(exc, OSError) and exc.errno else None
+
+
+def describe_filesystem(path: str | os.PathLike) -> str:
+    """``"tmpfs at /mnt/x (0 B free of 700 KiB)"``: the file system holding ``path`` (or its nearest
+    existing ancestor), for an error message that names the disk."""
+    p = Path(os.path.abspath(path))
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    mount = p
+    while not os.path.ismount(mount) and mount.parent != mount:
+        mount = mount.parent
+    kind = "file system"
+    try:
+        with open("/proc/self/mounts", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                parts = line.split()
+                if len(parts) >= 3 and parts[1].replace("\\040", " ") == str(mount):
+                    kind = parts[2]  # the last mount on a point is the one in effect
+    except OSError:
+        pass
+    try:
+        st = os.statvfs(p)
+        free, total = st.f_bavail * st.f_frsize, st.f_blocks * st.f_frsize
+        room = f" ({_size(free)} free of {_size(total)})"
+    except OSError:
+        room = ""
+    return f"{kind} at {mount}{room}"
+
+
+def _size(b: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if b < 1024 or unit == "GiB":
+            return f"{b:.0f} {unit}" if unit == "B" else f"{b:.1f} {unit}"
+        b /= 1024
+    return f"{b:.1f} TiB"  # pragma: no cover
+
+
+def output_error(path: str | os.PathLike, what: str, exc: BaseException) -> OutputError:
+    """An :class:`OutputError` for a failed write of ``path``: the system's error named (ENOSPC,
+    EROFS, ...) and the file system it happened on."""
+    import errno as errno_mod
+
+    code = _errno_of(exc)
+    if code:
+        why = f"{os.strerror(code)} ({errno_mod.errorcode.get(code, code)})"
+    else:
+        why = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+    return OutputError(f"cannot {what} {path}: {why} on the {describe_filesystem(Path(path).parent)}")
+
+
+def _make_reserve(path: Path) -> None:
+    """Set :data:`RESERVE_BYTES` aside beside ``path`` (OutputError if even that does not fit)."""
+    rp = reserve_path(path)
+    try:
+        fd = os.open(rp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            os.posix_fallocate(fd, 0, RESERVE_BYTES)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            rp.unlink()
+        raise output_error(path, "set aside room for", exc) from None
+
+
+def release_reserve(path: str | os.PathLike) -> bool:
+    """Remove the reserve of results file ``path`` (gives its room back); whether there was one."""
+    try:
+        reserve_path(path).unlink()
+        return True
+    except FileNotFoundError:
+        return False
+    except OSError as exc:
+        log.warning("could not remove %s: %s", reserve_path(path), exc)
+        return False
 
 
 # --------------------------------------------------------------------------- attributes
@@ -222,11 +340,17 @@ class ResultFile:
         """
         self.path = Path(path)
         self.role = str(role)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise output_error(self.path, "create the folder of", exc) from None
+        _make_reserve(self.path)
         try:
             self._f: h5py.File | None = h5py.File(self.path, "w", libver="latest")
-        except OSError as exc:
-            raise ResultsError(f"cannot create results file {self.path}: {exc}") from exc
+        except (OSError, RuntimeError) as exc:
+            release_reserve(self.path)
+            raise output_error(self.path, "create results file", exc) from None
+        self._failed: OutputError | None = None
         _write_attrs(self._f.attrs, {"format_version": FORMAT_VERSION, **dict(attrs or {}), "role": self.role})
         self._series: dict[str, h5py.Dataset] = {}
         self._row_shape: dict[str, tuple[int, ...]] = {}
@@ -262,10 +386,13 @@ class ResultFile:
         if flags:
             raise ResultsError(f"cannot continue results file {self.path}: its writer did not close it "
                                f"(status flags 0x{flags:02x}; repair_results first)")
+        _make_reserve(self.path)
         try:
             f = h5py.File(self.path, "a", libver="latest")
         except OSError as exc:
+            release_reserve(self.path)
             raise ResultsError(f"cannot continue results file {self.path}: {exc}") from exc
+        self._failed = None
         try:
             if COMMITTED not in f:
                 raise ResultsError(f"{self.path}: no {COMMITTED} (the file was never started)")
@@ -285,6 +412,7 @@ class ResultFile:
             self._names = list(names)
             self._committed = f[COMMITTED]
             self._committed[:] = np.array([self._written[k] for k in self._names], np.int64)
+            self._on_disk = {k: self._written[k] for k in self._names}
             for key in list(f.attrs):
                 if key in self.FINAL_ATTRS or (key.startswith("time_") and key.endswith(("_s", "_steps"))):
                     del f.attrs[key]
@@ -293,6 +421,7 @@ class ResultFile:
             f.swmr_mode = True
         except BaseException:
             f.close()
+            release_reserve(self.path)
             raise
         self._f = f
         self._buffered_bytes = 0
@@ -391,9 +520,13 @@ class ResultFile:
         self._names = list(self._series)
         self._committed = f.create_dataset(COMMITTED, data=np.zeros(len(self._names), np.int64))
         self._committed.attrs["series"] = json.dumps(self._names)
-        f.flush()
-        f.swmr_mode = True
+        try:
+            f.flush()
+            f.swmr_mode = True
+        except (OSError, RuntimeError) as exc:
+            raise self._fail(exc) from None
         self._started = True
+        self._on_disk = dict.fromkeys(self._names, 0)
         self._last_flush = time.monotonic()
         log.debug("%s: SWMR write mode on", self.path)
 
@@ -465,22 +598,29 @@ class ResultFile:
         """
         if self._closed or self._f is None:
             return
-        for key, buf in self._buffers.items():
-            if not buf:
-                continue
-            ds = self._series[key]
-            n0 = self._written[key]
-            block = np.stack(buf) if len(buf) > 1 else buf[0][np.newaxis, ...]
-            ds.resize(n0 + block.shape[0], axis=0)
-            ds[n0:n0 + block.shape[0]] = block
-            ds.flush()
-            self._written[key] = n0 + block.shape[0]
-            buf.clear()
-        self._f.flush()
-        if self._started:
-            self._committed[:] = np.array([self._written[k] for k in self._names], np.int64)
-            self._committed.flush()
+        if self._failed is not None:  # the disk refused a write: no more (the file keeps its committed rows)
+            raise self._failed
+        try:
+            for key, buf in self._buffers.items():
+                if not buf:
+                    continue
+                ds = self._series[key]
+                n0 = self._written[key]
+                block = np.stack(buf) if len(buf) > 1 else buf[0][np.newaxis, ...]
+                ds.resize(n0 + block.shape[0], axis=0)
+                ds[n0:n0 + block.shape[0]] = block
+                ds.flush()
+                self._written[key] = n0 + block.shape[0]
+                buf.clear()
             self._f.flush()
+            if self._started:
+                committed = np.array([self._written[k] for k in self._names], np.int64)
+                self._committed[:] = committed
+                self._committed.flush()
+                self._f.flush()
+                self._on_disk = dict(zip(self._names, committed.tolist()))
+        except (OSError, RuntimeError) as exc:  # h5py raises RuntimeError for a failed dataset flush
+            raise self._fail(exc) from None
         self._buffered_bytes = 0
         self._max_buffered_rows = 0
         self._last_flush = time.monotonic()
@@ -495,20 +635,53 @@ class ResultFile:
         """
         if self._closed:
             return
+        failed_before = self._failed  # the caller is handling it: not raised again
         try:
-            self.flush()
+            if failed_before is None:
+                self.flush()
+        except OutputError:
+            pass  # self._failed holds it
         finally:
             self._closed = True
             f, self._f = self._f, None
+            self._committed = None
+            release_reserve(self.path)  # the room to close in (HDF5 writes what it holds), and for the status
+            if f is not None and self._failed is not None and self._started:
+                # a flush cut short: every series back to its committed rows, so that a plain reader
+                # too sees records whole (series of one length); shrinking needs no room
+                for name, n in self._on_disk.items():
+                    with contextlib.suppress(OSError, RuntimeError, ValueError):
+                        if self._series[name].shape[0] > n:
+                            self._series[name].resize(n, axis=0)
             if f is not None:
-                f.close()
+                try:
+                    f.close()
+                except (OSError, RuntimeError) as exc:
+                    self._failed = self._failed or output_error(self.path, "close results file", exc)
+        failed = self._failed
         if final_attrs:
+            if failed is not None:  # a file that could not take all its rows is never "ok"
+                final_attrs = {**final_attrs, "status": "error",
+                               "error": final_attrs.get("error") if final_attrs.get("status") == "error"
+                               and final_attrs.get("error") else f"{type(failed).__name__}: {failed}"}
             try:
                 with h5py.File(self.path, "a", libver="latest") as g:
                     _write_attrs(g.attrs, final_attrs)
-            except OSError as exc:
-                raise ResultsError(f"cannot write final attributes to {self.path}: {exc}") from exc
+            except (OSError, RuntimeError) as exc:
+                err = output_error(self.path, "write the final attributes of", exc)
+                if failed_before is None:
+                    raise err from None
+                log.error("%s", err)
+        if failed is not None and failed_before is None:
+            raise failed
         log.debug("closed results file %s", self.path)
+
+    def _fail(self, exc: BaseException) -> OutputError:
+        """A write of the file failed: remember it (no more writes) and name it. The reserve is given
+        back when the file closes, not now (another writer on the disk would take it first)."""
+        self._failed = output_error(self.path, "write results file", exc)
+        log.error("%s", self._failed)
+        return self._failed
 
     @property
     def closed(self) -> bool:
@@ -561,15 +734,29 @@ def write_run_index(run_dir: str | os.PathLike, files: Mapping[str, str | os.Pat
     run_dir.mkdir(parents=True, exist_ok=True)
     index = run_dir / RUN_INDEX_NAME
     root = run_dir.resolve()
-    with h5py.File(index, "w", libver="latest") as f:
-        _write_attrs(f.attrs, {"format_version": FORMAT_VERSION, **dict(attrs or {})})
-        f.attrs["scene"] = str(scene_text)
-        for role, file in files.items():
-            role = _check_name(str(role))
-            target = _resolve_member(run_dir, file)
-            rel = Path(os.path.relpath(target, root)).as_posix()
-            f[role] = h5py.ExternalLink(rel, "/")
-    (run_dir / SCENE_FILE_NAME).write_text(str(scene_text), encoding="utf-8")
+    # each written beside and renamed over the old one: a full disk leaves the previous run.h5 whole
+    tmp = run_dir / f".{RUN_INDEX_NAME}.tmp"
+    try:
+        with h5py.File(tmp, "w", libver="latest") as f:
+            _write_attrs(f.attrs, {"format_version": FORMAT_VERSION, **dict(attrs or {})})
+            f.attrs["scene"] = str(scene_text)
+            for role, file in files.items():
+                role = _check_name(str(role))
+                target = _resolve_member(run_dir, file)
+                rel = Path(os.path.relpath(target, root)).as_posix()
+                f[role] = h5py.ExternalLink(rel, "/")
+        os.replace(tmp, index)
+        tmp = run_dir / f".{SCENE_FILE_NAME}.tmp"
+        tmp.write_text(str(scene_text), encoding="utf-8")
+        os.replace(tmp, run_dir / SCENE_FILE_NAME)
+    except (OSError, RuntimeError) as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise output_error(index if tmp.name.endswith(".h5.tmp") else run_dir / SCENE_FILE_NAME, "write", exc) from None
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     log.debug("wrote run index %s with roles %s", index, sorted(files))
     return index
 
