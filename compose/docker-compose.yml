@@ -1,7 +1,9 @@
 # A bdcouple run in containers: a Zenoh router and the three processes, one image.
 # The processes are clients of the router (--mode client), which routes between them, so each
-# service may run on another host: they only need to reach the router's TCP port 7447.
+# service may run on another host: they only need to reach the router's port 7447. Every link is
+# TLS with mutual authentication and a password per process, from a `bdcouple certs` folder:
 #
+#   bdcouple certs compose/certs            # once (add --host router=<its address> for other hosts)
 #   RUN_ID=beam1 SCENE=chain1d-step docker compose -f compose/docker-compose.yml up --build \
 #       --abort-on-container-exit --exit-code-from interface
 #
@@ -21,6 +23,7 @@ x-process: &process
   volumes:
     - ${RUNS_DIR:-../runs}:/runs
     - ./scenes:/scenes:ro
+    - ${CERTS_DIR:-./certs}:/certs:ro
     - cache:/cache
 
 # a solver that ended well keeps its container SOLVER_LINGER s more, so that the interface's exit
@@ -35,25 +38,29 @@ x-solver: &solver
 services:
   router:
     <<: *bdcouple
-    command: ["router", "--config", "/etc/bdcouple/router.json5"]
+    command: ["router", "--config", "/etc/bdcouple/router.json5", "--tls", "/certs", "--tls-mutual"]
     volumes:
       - ./router.json5:/etc/bdcouple/router.json5:ro
+      - ${CERTS_DIR:-./certs}:/certs:ro
     ports: ["7447:7447"]
 
   interface:
     <<: *process
     command: ["interface", "--scene", "${SCENE:-chain1d-step}", "--run-id", "${RUN_ID:-compose}",
-              "--out", "/runs/${RUN_ID:-compose}", "--mode", "client", "--connect", "${ROUTER:-tcp/router:7447}"]
+              "--out", "/runs/${RUN_ID:-compose}", "--mode", "client", "--connect", "${ROUTER:-tls/router:7447}",
+              "--tls", "/certs", "--tls-mutual"]
 
   dem:
     <<: *solver
     command: ["dem", "--scene", "${SCENE:-chain1d-step}", "--run-id", "${RUN_ID:-compose}",
-              "--out", "/runs/${RUN_ID:-compose}", "--mode", "client", "--connect", "${ROUTER:-tcp/router:7447}"]
+              "--out", "/runs/${RUN_ID:-compose}", "--mode", "client", "--connect", "${ROUTER:-tls/router:7447}",
+              "--tls", "/certs", "--tls-mutual"]
 
   cnem:
     <<: *solver
     command: ["cnem", "--scene", "${SCENE:-chain1d-step}", "--run-id", "${RUN_ID:-compose}",
-              "--out", "/runs/${RUN_ID:-compose}", "--mode", "client", "--connect", "${ROUTER:-tcp/router:7447}"]
+              "--out", "/runs/${RUN_ID:-compose}", "--mode", "client", "--connect", "${ROUTER:-tls/router:7447}",
+              "--tls", "/certs", "--tls-mutual"]
 
 volumes:
   cache:

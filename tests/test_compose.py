@@ -21,6 +21,7 @@ import pytest
 yaml = pytest.importorskip("yaml")
 
 from common.cli.main import build_parser  # noqa: E402
+from common.errors import TransportError  # noqa: E402
 from common.io.scene import builtin_scenes  # noqa: E402
 from common.transport.session import router_config  # noqa: E402
 
@@ -81,14 +82,19 @@ def test_the_processes_are_clients_of_the_router_the_file_configures(services):
     assert router.command == "router" and not router.listen
     source, ro = mounts(svc["router"])[str(router.config)]
     assert ro and (COMPOSE / source).resolve() == COMPOSE / "router.json5"
-    listen = json.loads(router_config(str(COMPOSE / "router.json5")).get_json("listen/endpoints"))
-    assert len(listen) == 1 and listen[0].startswith("tcp/0.0.0.0:"), listen
+    with pytest.raises(TransportError, match="need the certificates"):  # the file alone: no plain router
+        router_config(str(COMPOSE / "router.json5"))
+    conf = router_config(str(COMPOSE / "router.json5"), tls={"tls_ca": "ca.pem", "tls_cert": "c.pem", "tls_key": "c.key"})
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    assert len(listen) == 1 and listen[0].startswith("tls/0.0.0.0:"), listen
     port = listen[0].rsplit(":", 1)[1]
     assert f"{port}:{port}" in svc["router"]["ports"]  # reachable from the other hosts
+    assert router.tls_mutual and mounts(svc["router"])[str(router.tls)][1]  # the certificates, read-only
     for role in ROLES:
         a = build_parser().parse_args(svc[role]["command"])
         assert a.command == role and a.mode == "client" and not a.listen, (role, a)
-        assert a.connect == [f"tcp/router:{port}"], (role, a.connect)  # the router service's name and port
+        assert a.connect == [f"tls/router:{port}"], (role, a.connect)  # the router service's name and port
+        assert a.tls == str(router.tls) and a.tls_mutual and mounts(svc[role])[a.tls][1], (role, a)
         assert svc[role]["depends_on"] == ["router"]
         assert a.scene in builtin_scenes() or a.scene.startswith("/scenes/"), a.scene
         m = mounts(svc[role])
@@ -155,7 +161,7 @@ def test_docker_compose_config_validates_and_interpolates_the_file():
     cli = _compose_cli()
     if cli is None:
         pytest.skip("neither `docker compose` nor `docker-compose` is installed (Debian: apt install docker-compose)")
-    env = {**os.environ, "RUN_ID": "r1", "SCENE": "/scenes/s.toml", "ROUTER": "tcp/203.0.113.5:7447"}
+    env = {**os.environ, "RUN_ID": "r1", "SCENE": "/scenes/s.toml", "ROUTER": "tls/203.0.113.5:7447"}
     out = subprocess.run(cli + ["-f", str(COMPOSE / "docker-compose.yml"), "config"], capture_output=True,
                          text=True, env=env, timeout=60)
     assert out.returncode == 0, out.stderr
@@ -163,4 +169,4 @@ def test_docker_compose_config_validates_and_interpolates_the_file():
     for role in ROLES:
         a = build_parser().parse_args(svc[role]["command"])
         assert (a.run_id, a.scene, str(a.out), a.connect) == ("r1", "/scenes/s.toml", "/runs/r1",
-                                                               ["tcp/203.0.113.5:7447"])
+                                                               ["tls/203.0.113.5:7447"])

@@ -19,36 +19,42 @@ def _localise(argv: list[str], port: int) -> list[str]:
     out = [a.replace("<router-host>", "127.0.0.1").replace(":7447", f":{port}") for a in argv]
     if out[1] == "router":
         out = [str(ROOT / a) if a == "compose/router.json5" else a for a in out]
-        out += ["--listen", f"tcp/127.0.0.1:{port}"]
+        out += ["--listen", f"tls/127.0.0.1:{port}"]
     return out
 
 
 def test_the_readme_router_recipe_couples_and_equals_the_launcher(tmp_path):
+    """The recipe with its certificates: mutual TLS, a password per process (from the certs folder)."""
     recipe = readme_recipe()
-    assert [line[:2] for line in recipe] == [["bdcouple", "router"], *[["bdcouple", r] for r in ROLES],
-                                             ["bdcouple", "index"]], recipe
-    for line in recipe[1:4]:  # the processes are clients of the router
+    assert [line[:2] for line in recipe] == [["bdcouple", "certs"], ["bdcouple", "router"],
+                                             *[["bdcouple", r] for r in ROLES], ["bdcouple", "index"]], recipe
+    assert "--tls" in recipe[1] and "--tls-mutual" in recipe[1]
+    for line in recipe[2:5]:  # the processes are clients of the router, over TLS
         assert line[line.index("--mode") + 1] == "client" and line[line.index("--connect") + 1] \
-            == "tcp/<router-host>:7447", line
+            == "tls/<router-host>:7447" and "--tls-mutual" in line, line
     write_scene(tmp_path, "chain1d-step")
     port = free_tcp_port()
     procs = Processes()
+    certs = procs.start("certs", BDCOUPLE + _localise(recipe[0], port)[1:], tmp_path / "certs.log", cwd=tmp_path)
+    assert certs.wait(timeout=120) == 0, procs.log("certs")
     try:
-        router = procs.start("router", BDCOUPLE + _localise(recipe[0], port)[1:], tmp_path / "router.log",
+        router = procs.start("router", BDCOUPLE + _localise(recipe[1], port)[1:], tmp_path / "router.log",
                              cwd=tmp_path)
-        for line in recipe[1:4]:
+        for line in recipe[2:5]:
             procs.start(line[1], BDCOUPLE + _localise(line, port)[1:], tmp_path / f"{line[1]}.log", cwd=tmp_path)
         codes = procs.wait(ROLES, timeout=240)
         assert codes == dict.fromkeys(ROLES, 0), {r: (codes[r], procs.log(r)[-1500:]) for r in ROLES}
         assert router.poll() is None, procs.log("router")  # the router serves until it is stopped
     finally:
         procs.stop()
-    index = procs.start("index", BDCOUPLE + recipe[4][1:], tmp_path / "index.log", cwd=tmp_path)
+    index = procs.start("index", BDCOUPLE + recipe[5][1:], tmp_path / "index.log", cwd=tmp_path)
     assert index.wait(timeout=120) == 0, procs.log("index")
     run = tmp_path / "runs" / "r1"
     assert (run / "run.h5").is_file()
     launcher_run(tmp_path / "s.toml", tmp_path / "reference")
     assert assert_same_results(run, tmp_path / "reference") > 10
+    passwords = [p.read_text().strip() for p in (tmp_path / "certs").glob("*.password")]
+    assert len(passwords) == 3 and not any(pw in procs.log(r) for pw in passwords for r in ROLES + ("router",))
 
 
 def test_a_client_listens_on_nothing_and_names_the_router_it_cannot_reach():
@@ -97,6 +103,7 @@ def test_the_router_listens_on_loopback_by_default():
     assert json.loads(conf.get_json("listen/endpoints")) == [DEFAULT_ROUTER_LISTEN] == ["tcp/127.0.0.1:7447"]
     assert json.loads(conf.get_json("mode")) == "router"
     # compose's file: its own endpoint, the participants' lease (a silent process is dead after 3 s)
-    conf = router_config(str(ROOT / "compose" / "router.json5"))
+    conf = router_config(str(ROOT / "compose" / "router.json5"), tls={"tls_ca": "ca.pem", "tls_cert": "r.pem",
+                                                                     "tls_key": "r.key"})
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 3000
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False

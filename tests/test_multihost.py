@@ -17,6 +17,7 @@ import re
 import secrets
 import shutil
 import subprocess
+import sys
 import time
 from datetime import datetime
 from pathlib import Path
@@ -136,17 +137,24 @@ def procs():
     p.stop()  # whatever is left, by PID
 
 
-def start_run(hosts: Hosts, procs: Processes, topology: str, scene: Path, out: Path, run_id: str) -> None:
+def start_run(hosts: Hosts, procs: Processes, topology: str, scene: Path, out: Path, run_id: str,
+              certs: Path | None = None) -> None:
     """The router (topology "router") and the three processes, each in its host, with the BLAS threads
-    `bdcouple run` gives its processes (one: the interface's 3D solve sums in another order with two)."""
+    `bdcouple run` gives its processes (one: the interface's 3D solve sums in another order with two).
+    ``certs``: a `bdcouple certs` folder: mutual TLS, and through the router the processes' passwords."""
     env = {**os.environ, **dict.fromkeys(BLAS_THREAD_VARIABLES, "1")}
+    scheme = "tls" if certs else "tcp"
+    tls = ["--tls", str(certs), "--tls-mutual"] if certs else []
     if topology == "router":
-        procs.start("router", hosts.run_in("router", BDCOUPLE + ["router", "--listen", f"tcp/{hosts.addr('router')}:{PORT}"]),
-                    out.parent / f"{run_id}-router.log")
-        links = {role: ["--mode", "client", "--connect", f"tcp/{hosts.addr('router')}:{PORT}"] for role in ROLES}
+        users = ["--users", str(certs / "users.txt")] if certs else []
+        procs.start("router", hosts.run_in("router", BDCOUPLE + ["router", "--listen", f"{scheme}/{hosts.addr('router')}:{PORT}"]
+                                           + tls + users), out.parent / f"{run_id}-router.log")
+        links = {role: ["--mode", "client", "--connect", f"{scheme}/{hosts.addr('router')}:{PORT}"] + tls
+                 + (["--password-file", str(certs / f"{role}.password")] if certs else []) for role in ROLES}
     else:
-        links = {"interface": ["--mode", "peer", "--listen", f"tcp/{hosts.addr('interface')}:{PORT}"],
-                 **{r: ["--mode", "peer", "--connect", f"tcp/{hosts.addr('interface')}:{PORT}"] for r in ("dem", "cnem")}}
+        links = {"interface": ["--mode", "peer", "--listen", f"{scheme}/{hosts.addr('interface')}:{PORT}"] + tls,
+                 **{r: ["--mode", "peer", "--connect", f"{scheme}/{hosts.addr('interface')}:{PORT}"] + tls
+                    for r in ("dem", "cnem")}}
     for role in ROLES:
         argv = BDCOUPLE + [role, "--scene", str(scene), "--run-id", run_id, "--out", str(out)] + links[role]
         procs.start(role, hosts.run_in(role, argv), out.parent / f"{run_id}-{role}.log", env=env)
@@ -205,3 +213,79 @@ def test_a_link_cut_mid_run_names_the_host_behind_it_and_leaves_no_process(hosts
     seen = _logged_at(log, "liveliness token of 'dem' lost")
     assert seen is not None, log[-2000:]
     print(f"\n{topology}: link of dem cut, interface saw it {seen - cut_at:.2f} s later; exit codes {codes}")
+
+
+# A stranger on the cnem host: opens a session to ENDPOINT with the given certificate, key and password
+# and, if it got in, publishes forged steps as dem for 3 s. Exit 0: refused (never saw the interface).
+INTRUDER = """
+import sys, time
+from common.errors import TransportError, TransportTimeout
+from common.transport import protocol as P
+from common.transport.links import Links
+from common.transport.session import Transport
+import numpy as np
+mode, endpoint, run_id, ca, cert, key, password = sys.argv[1:8]
+links = Links(mode=mode, connect_timeout=4.0, tls_ca=ca, tls_cert=cert, tls_key=key, tls_mutual=True,
+              user="dem" if password else "", password=password)
+try:
+    with Transport(run_id, "dem", connect=[endpoint], links=links) as tr:
+        try:
+            tr.wait_for(["interface"], timeout=4.0)
+        except TransportTimeout:
+            sys.exit(0)
+        for n in range(60):
+            tr.publish(P.to_interface("dem"), P.step(n + 1, np.full((21, 1), 1e3)))
+            time.sleep(0.05)
+        sys.exit(1)
+except TransportError as exc:
+    print("refused:", exc)
+    sys.exit(0)
+"""
+
+
+@pytest.mark.parametrize("topology,scene", [("peer", "chain1d-step"), ("router", "chain1d-step"),
+                                            pytest.param("router", "beam3d", marks=pytest.mark.slow)])
+def test_mutual_tls_across_hosts_equals_the_loopback_run_and_refuses_strangers(hosts, references, procs, tmp_path,
+                                                                               topology, scene):
+    """(c) every link TLS with mutual authentication (and through the router a password per process):
+    the run equals the loopback one bit for bit; a stranger with a certificate of another CA (the
+    deployment's CA certificate and dem's password in hand), and through the router one with dem's
+    own certificate but a wrong password, never get in: the listener's log names the bad certificate,
+    and the results show that none of their forged steps reached the interface."""
+    from common.transport.certs import make_certificates
+
+    scene_file, loopback = references(scene)
+    certs, strange = tmp_path / "certs", tmp_path / "strange"
+    make_certificates(certs, {"router": [hosts.addr("router")], "interface": [hosts.addr("interface")]})
+    make_certificates(strange)
+    out = tmp_path / "run"
+    run_id = f"tls-{topology}"
+    start_run(hosts, procs, topology, scene_file, out, run_id, certs=certs)
+    listener = "router" if topology == "router" else "interface"
+    endpoint = f"tls/{hosts.addr(listener)}:{PORT}"
+    mode = "client" if topology == "router" else "peer"
+    password = (certs / "dem.password").read_text().strip() if topology == "router" else ""
+    attempts = {"foreign certificate": [str(certs / "ca.pem"), str(strange / "dem.pem"), str(strange / "dem.key"),
+                                        password]}
+    if topology == "router":
+        attempts["wrong password"] = [str(certs / "ca.pem"), str(certs / "dem.pem"), str(certs / "dem.key"), "guess"]
+    deadline = time.monotonic() + 120
+    while "hello from dem" not in procs.log("interface"):  # the run is on
+        assert time.monotonic() < deadline and procs.procs["interface"].poll() is None, procs.log("interface")[-2000:]
+        time.sleep(0.05)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    for what, files in attempts.items():
+        name = f"intruder-{what.replace(' ', '-')}"
+        procs.start(name, hosts.run_in("cnem", [sys.executable, "-c", INTRUDER, mode, endpoint, run_id, *files]),
+                    tmp_path / f"{name}.log", env=env)
+    codes = procs.wait(ROLES + tuple(procs.procs)[-len(attempts):], timeout=300)
+    assert {r: codes[r] for r in ROLES} == dict.fromkeys(ROLES, 0), {r: procs.log(r)[-1500:] for r in ROLES}
+    for what in attempts:
+        name = f"intruder-{what.replace(' ', '-')}"
+        assert codes[name] == 0, (what, procs.log(name)[-1500:])  # refused
+    assert "invalid peer certificate" in procs.log(listener), procs.log(listener)[-2000:]
+    assert assert_same_results(out, loopback) > 10  # no forged step was used
+    with h5py.File(out / "interface.h5", "r") as f:
+        assert int(f.attrs["dropped_messages"]) == 0  # nothing of theirs even arrived
+    for role in ROLES:  # the passwords never reach a log
+        assert password == "" or password not in procs.log(role)

@@ -102,11 +102,29 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--mode", choices=["peer", "client"], default=None,
                        help="peer: direct links (default: the scene's transport.mode); client: through a router "
                             "(bdcouple router), --connect its endpoint")
+        q.add_argument("--tls", default=None, metavar="DIR",
+                       help="TLS with a `bdcouple certs` folder (default: the scene's transport.tls); tls/ endpoints")
+        q.add_argument("--tls-mutual", action="store_true", default=None,
+                       help="mutual TLS: a listener accepts only peers with a certificate of the CA")
+        q.add_argument("--password-file", default=None, metavar="FILE",
+                       help="this role's password to the router (client mode; default transport.password_file, "
+                            "else <role>.password of the --tls folder)")
 
     ro = sub.add_parser("router", help="run a Zenoh router: the processes of a run connect to it with --mode client")
     ro.add_argument("--config", type=Path, default=None, help="zenoh JSON5 configuration (e.g. compose/router.json5)")
     ro.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                     help="replaces the configuration's endpoints (default tcp/127.0.0.1:7447)")
+    ro.add_argument("--tls", type=Path, default=None, metavar="DIR",
+                    help="TLS with the CA and router.pem/.key of a `bdcouple certs` folder (tls/ endpoints)")
+    ro.add_argument("--tls-mutual", action="store_true", help="accept only clients with a certificate of the CA")
+    ro.add_argument("--users", type=Path, default=None, metavar="FILE",
+                    help="user:password dictionary (default: users.txt of the --tls folder): only those clients get in")
+
+    ce = sub.add_parser("certs", help="make a CA and the certificates and passwords of a deployment (TLS)")
+    from common.transport.certs import CertsCommand
+
+    CertsCommand.add_arguments(ce)
+    ce.set_defaults(command_run=CertsCommand.run)
 
     s = sub.add_parser("scenes", help="list the built-in scenes, or print one")
     s.add_argument("action", nargs="?", default="list", choices=["list", "show"], help="list (default) or show NAME")
@@ -157,6 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sizes", default=None, help="comma-separated problem sizes (solver benchmarks)")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
     b.add_argument("--lammps", default=None, metavar="PYTHON", help="dem: also time LAMMPS under this Python")
+    b.add_argument("--tls", action="store_true",
+                   help="transport: the coupled step time through a router with and without mutual TLS, alternating")
+    b.add_argument("--scene", default="chain1d-step", help="transport --tls: the scene (default chain1d-step)")
+    b.add_argument("--repeats", type=int, default=2, help="transport --tls: runs of each kind (default 2)")
     _add_examples(sub)
     return p
 
@@ -172,7 +194,8 @@ EXAMPLES = {
              "--connect tcp/127.0.0.1:7447"],
     "interface": ["bdcouple interface --scene chain1d-step --run-id hand1 --out runs/hand1 --mode client "
                   "--connect tcp/127.0.0.1:7447"],
-    "router": ["bdcouple router", "bdcouple router --config compose/router.json5 --listen tcp/0.0.0.0:7447"],
+    "router": ["bdcouple router", "bdcouple router --config compose/router.json5 --tls certs --tls-mutual"],
+    "certs": ["bdcouple certs certs --host router=198.51.100.14", "bdcouple certs compose/certs"],
     "scenes": ["bdcouple scenes", "bdcouple scenes show validation-bending > my-beam.toml"],
     "check": ["bdcouple check my-beam.toml", "bdcouple check validation-tension --set material.E=70"],
     "index": ["bdcouple index runs/hand1"],
@@ -180,7 +203,8 @@ EXAMPLES = {
     "study": ["bdcouple study speed-accuracy --scene validation-tension", "bdcouple study weights"],
     "advise": ["bdcouple advise validation-tension", "bdcouple advise spall-bar --check"],
     "calibrate": ["bdcouple calibrate --E 70GPa --nu 0.2", "bdcouple calibrate --E 70GPa --nu 0.2 --strength 50MPa"],
-    "bench": ["bdcouple bench transport", "bdcouple bench dem --sizes 1000,4000", "bdcouple bench cnem --json"],
+    "bench": ["bdcouple bench transport", "bdcouple bench transport --tls --repeats 3",
+              "bdcouple bench dem --sizes 1000,4000", "bdcouple bench cnem --json"],
 }
 
 
@@ -282,7 +306,11 @@ def _cmd_participant(a) -> int:
     from common.transport import links
 
     scene = load_scene(a.scene, a.overrides)
-    links.configure(mode=a.mode or scene.transport.mode, connect_timeout=scene.transport.handshake_timeout)
+    t = scene.transport
+    links.configure(links.from_options(
+        a.command, a.mode or t.mode, t.handshake_timeout, tls=a.tls if a.tls is not None else t.tls,
+        tls_mutual=a.tls_mutual if a.tls_mutual is not None else t.tls_mutual,
+        password_file=a.password_file if a.password_file is not None else t.password_file))
     a.out.mkdir(parents=True, exist_ok=True)
     entry = participant_entry(a.command)
     entry(ParticipantArgs(scene, a.run_id, a.out, a.listen, a.connect, resume_step=a.resume_step))
@@ -298,7 +326,13 @@ def _cmd_router(a) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, lambda *_: stop.set())
-    with Router(str(a.config) if a.config else None, a.listen) as router:
+    from common.transport.links import certificate_files
+
+    tls = certificate_files(a.tls, "router") if a.tls else None
+    if a.tls and a.users is None and (a.tls / "users.txt").is_file():
+        a.users = a.tls / "users.txt"  # the folder's dictionary: only its processes get in
+    with Router(str(a.config) if a.config else None, a.listen, tls=tls, mutual=a.tls_mutual,
+                users=str(a.users) if a.users else None) as router:
         log.info("router %s listening on %s", router.zid, ", ".join(router.listen))
         while not stop.wait(0.5):
             pass
@@ -390,6 +424,12 @@ def _cmd_verify(a) -> int:
 
 
 def _cmd_bench(a) -> int:
+    if a.what == "transport" and a.tls:
+        from common.transport.bench_tls import bench_tls, format_tls_table
+
+        result = bench_tls(a.scene, a.repeats)
+        print(json.dumps(result, indent=2) if a.json else format_tls_table(result))
+        return 0
     if a.what == "transport":
         from common.transport.bench import bench_transport, format_table
 

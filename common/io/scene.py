@@ -78,7 +78,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
                 "checkpoint_interval": ("steps|time", "0 (off), steps in [1,1000000000], or a time > 0")},
     "transport": {"timeout": ("time", "(0,604800]"), "handshake_timeout": ("time", "(0,604800]"),
                   "setup_timeout": ("time", "(0,604800]"), "affinity": ("choice:auto,none,dem-core", ""),
-                  "mode": ("choice:peer,client", "")},
+                  "mode": ("choice:peer,client", ""), "tls": ("path", ""), "tls_mutual": ("bool", ""),
+                  "password_file": ("path", "")},
     "check": {"plausibility": ("bool", "")},
 }
 _TOP = {"name", "description", "model", "dim"}

@@ -269,13 +269,22 @@ class Transport:
     ``mode``: how processes started by hand reach each other (``--mode`` overrides it): ``peer``,
     direct links (the interface listens, the solvers connect to it), or ``client``, every process
     connects to a Zenoh router (``bdcouple router``) that routes between them
-    (:mod:`common.transport.links`). ``bdcouple run`` always uses peers on loopback."""
+    (:mod:`common.transport.links`). ``bdcouple run`` always uses peers on loopback.
+    ``tls``: a folder made by ``bdcouple certs`` (empty: no TLS): every link TLS (``tls/`` endpoints),
+    each process with its own certificate; ``tls_mutual``: listeners accept only peers with a
+    certificate of the folder's CA; ``password_file``: the process's password to its router (client
+    mode, the user being the role; a file readable by its owner alone; default the ``tls`` folder's
+    ``<role>.password``). ``--tls``, ``--tls-mutual``
+    and ``--password-file`` override them."""
 
     timeout: float = 30.0
     handshake_timeout: float = 120.0
     setup_timeout: float = 21600.0
     affinity: str = "auto"
     mode: str = "peer"
+    tls: str = ""
+    tls_mutual: bool = False
+    password_file: str = ""
 
 
 @dataclass(frozen=True)

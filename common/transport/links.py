@@ -20,11 +20,14 @@ uses them unless given others. This module imports no zenoh.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import os
+import stat
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 from common.errors import TransportError
 
-__all__ = ["Links", "MODES", "current", "configure"]
+__all__ = ["Links", "MODES", "current", "configure", "from_options", "certificate_files", "read_secret"]
 
 #: the topologies a participant's session may take
 MODES = ("peer", "client")
@@ -40,12 +43,79 @@ class Links:
 
     mode: str = "peer"
     connect_timeout: float = 120.0
+    #: TLS (every endpoint ``tls/...``): the CA that signs every certificate of the deployment, and this
+    #: process's certificate and key (its server identity when it listens, its client one in mutual TLS)
+    tls_ca: str = ""
+    tls_cert: str = ""
+    tls_key: str = ""
+    #: mutual TLS: a listener accepts only peers with a certificate of the CA
+    tls_mutual: bool = False
+    #: user/password authentication to the router (client mode; the router holds the dictionary)
+    user: str = ""
+    password: str = field(default="", repr=False)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise TransportError(f"transport mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if not self.connect_timeout > 0:
             raise TransportError(f"connect_timeout must be > 0 s, got {self.connect_timeout!r}")
+        if any((self.tls_ca, self.tls_cert, self.tls_key)) and not all((self.tls_ca, self.tls_cert, self.tls_key)):
+            raise TransportError("TLS needs the CA, a certificate and its key (transport.tls: a `bdcouple certs` folder)")
+        if self.tls_mutual and not self.tls_ca:
+            raise TransportError("mutual TLS (transport.tls_mutual) needs transport.tls")
+        if bool(self.user) != bool(self.password):
+            raise TransportError("user/password authentication needs both a user and a password")
+
+    @property
+    def tls(self) -> bool:
+        return bool(self.tls_ca)
+
+
+def certificate_files(folder: str | os.PathLike, name: str) -> dict[str, str]:
+    """The CA, certificate and key of ``name`` in a folder made by ``bdcouple certs`` (TransportError
+    naming the first one missing)."""
+    folder = Path(folder)
+    files = {"tls_ca": folder / "ca.pem", "tls_cert": folder / f"{name}.pem", "tls_key": folder / f"{name}.key"}
+    for path in files.values():
+        if not path.is_file():
+            raise TransportError(f"no {path.name} in {folder} (make the folder with `bdcouple certs {folder}`)")
+    return {k: str(v) for k, v in files.items()}
+
+
+def read_secret(path: str | os.PathLike) -> str:
+    """The first line of a secret file (a password) that must be a regular file readable by its owner
+    alone; the content never goes into an error message."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except OSError as exc:
+        raise TransportError(f"cannot read the password file {path}: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or stat.S_IMODE(st.st_mode) & 0o077:
+            raise TransportError(f"the password file {path} must be a regular file readable by its owner alone "
+                                 f"(mode {stat.S_IMODE(st.st_mode):o}: chmod 600 it)")
+        data = os.read(fd, 4097)
+    finally:
+        os.close(fd)
+    secret = data.decode("utf-8", "replace").splitlines()[0].strip() if data.strip() else ""
+    if not secret:
+        raise TransportError(f"the password file {path} is empty")
+    return secret
+
+
+def from_options(role: str, mode: str, connect_timeout: float, tls: str = "", tls_mutual: bool = False,
+                 password_file: str = "") -> Links:
+    """A participant's links from its scene's ``transport`` section and command line: ``tls`` a
+    ``bdcouple certs`` folder (the role's certificate and, for a client, its ``<role>.password`` if
+    there), ``password_file`` the role's password (the user is the role)."""
+    files = certificate_files(tls, role) if tls else {}
+    if tls and not password_file and mode == "client" and (Path(tls) / f"{role}.password").is_file():
+        password_file = str(Path(tls) / f"{role}.password")  # the folder's own: `bdcouple certs` made it
+    auth = {"user": role, "password": read_secret(password_file)} if password_file else {}
+    if auth and mode != "client":
+        raise TransportError("a password (transport.password_file) authenticates a client to its router: "
+                             "use it with transport.mode = \"client\"")
+    return Links(mode=mode, connect_timeout=connect_timeout, tls_mutual=bool(tls_mutual), **files, **auth)
 
 
 _CURRENT = Links()

@@ -20,6 +20,11 @@ Zenoh configuration (:func:`_zenoh_config`) and why:
   and token; ``open()`` waits up to ``Links.connect_timeout`` for it and then fails naming it.
   A peer that only connects to a router is never reached (the router does not relay between
   peers and there is nothing to dial), so the router topology takes clients.
+* TLS (``Links.tls_*``, a ``bdcouple certs`` folder): ``transport.link.tls`` with the CA, the
+  process's certificate and key as listener and dialer, ``enable_mtls`` for mutual TLS and the
+  dialed name checked; every endpoint ``tls/``. A client's password: ``transport.auth.usrpwd``;
+  a router's dictionary: ``usrpwd.dictionary_file``. Zenoh's warnings then go to stderr (how a
+  refused peer shows); zenoh's error texts, which may quote the configuration, are not shown.
 * ``connect.exit_on_failure: false``, ``connect.timeout_ms: -1`` and a fast
   ``connect.retry`` (50 ms doubling up to 500 ms): the processes start in any
   order; ``open()`` returns without the peer and keeps dialing in the
@@ -52,6 +57,7 @@ import hashlib
 import hmac
 import json
 import logging
+import os
 import secrets
 import socket
 import struct
@@ -234,19 +240,55 @@ def _zenoh_config(listen: Sequence[str], connect: Sequence[str], links: Links | 
             },
             **_link_settings(),
         }
+    _check_schemes(list(listen) + list(connect), links.tls)
+    if links.tls:
+        conf["transport"]["link"]["tls"] = _tls_settings(links.tls_ca, links.tls_cert, links.tls_key, links.tls_mutual)
+        _log_zenoh_warnings()
+    if links.user:
+        conf["transport"]["auth"] = {"usrpwd": {"user": links.user, "password": links.password}}
     try:
         return zenoh.Config.from_json5(json.dumps(conf))
-    except zenoh.ZError as exc:
+    except zenoh.ZError:  # its text may quote the configuration, password included: not shown
         raise TransportError(
-            f"invalid zenoh configuration (mode={links.mode}, listen={list(listen)}, connect={list(connect)}): {exc}"
+            f"invalid zenoh configuration (mode={links.mode}, listen={list(listen)}, connect={list(connect)})"
         ) from None
+
+
+def _tls_settings(ca: str, cert: str, key: str, mutual: bool) -> dict[str, Any]:
+    """Zenoh's ``transport.link.tls``: one certificate and key both as a listener (server) and, for
+    mutual TLS, as a dialer (client); the peer's name checked against its certificate on connect."""
+    return {"root_ca_certificate": ca, "listen_certificate": cert, "listen_private_key": key,
+            "connect_certificate": cert, "connect_private_key": key, "enable_mtls": bool(mutual),
+            "verify_name_on_connect": True}
+
+
+def _check_schemes(endpoints: Sequence[str], tls: bool) -> None:
+    """With TLS every endpoint is ``tls/...`` (no plain link by mistake); without, none is."""
+    wrong = [e for e in endpoints if e.startswith("tls/") != tls]
+    if wrong:
+        raise TransportError(f"with TLS (transport.tls) every endpoint is tls/<host>:<port>, got {wrong}" if tls else
+                             f"tls/ endpoints {wrong} need the certificates (transport.tls, --tls DIR)")
+
+
+_ZENOH_LOG = False
+
+
+def _log_zenoh_warnings() -> None:
+    """Zenoh's own warnings to stderr (the process's log), once per process: with TLS they are how a
+    refused peer shows (``invalid peer certificate: ...``). Plain text (NO_COLOR), RUST_LOG wins."""
+    global _ZENOH_LOG
+    if not _ZENOH_LOG:
+        _ZENOH_LOG = True
+        os.environ.setdefault("NO_COLOR", "1")
+        zenoh.init_log_from_env_or("warn")
 
 
 #: where ``bdcouple router`` listens without --config or --listen: loopback only
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
 
 
-def router_config(path: str | None = None, listen: Sequence[str] = ()) -> zenoh.Config:
+def router_config(path: str | None = None, listen: Sequence[str] = (), tls: dict[str, str] | None = None,
+                  mutual: bool = False, users: str | None = None) -> zenoh.Config:
     """The zenoh Config of a router: the file at ``path`` (JSON5, e.g. compose/router.json5) or the
     defaults, always ``mode: router``; ``listen`` replaces the file's endpoints. Lease, keep-alive,
     open timeout and scouting are the participants' (:func:`_link_settings`) unless the file sets
@@ -264,8 +306,18 @@ def router_config(path: str | None = None, listen: Sequence[str] = ()) -> zenoh.
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         conf.insert_json5("listen/exit_on_failure", "true")  # a port that cannot be bound: at once
+        if tls:
+            conf.insert_json5("transport/link/tls", json.dumps(_tls_settings(tls["tls_ca"], tls["tls_cert"],
+                                                                             tls["tls_key"], mutual)))
+        if users:
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(users)))
+        endpoints = json.loads(conf.get_json("listen/endpoints")) or []
+        has_tls = json.loads(conf.get_json("transport/link/tls/root_ca_certificate")) is not None
     except zenoh.ZError as exc:
         raise TransportError(f"invalid router configuration ({path or 'defaults'}): {exc}") from None
+    _check_schemes(endpoints, has_tls)
+    if has_tls or users:
+        _log_zenoh_warnings()
     return conf
 
 
@@ -281,12 +333,13 @@ class Router:
     """A Zenoh router in this process (``bdcouple router``): routes the messages and liveliness
     tokens of the clients that connect to it. ``close()`` ends it (idempotent)."""
 
-    def __init__(self, path: str | None = None, listen: Sequence[str] = ()) -> None:
-        conf = router_config(path, listen)
+    def __init__(self, path: str | None = None, listen: Sequence[str] = (), tls: dict[str, str] | None = None,
+                 mutual: bool = False, users: str | None = None) -> None:
+        conf = router_config(path, listen, tls, mutual, users)
         self.listen = tuple(json.loads(conf.get_json("listen/endpoints")) or ())
         try:
             self._session = zenoh.open(conf)
-        except zenoh.ZError as exc:
+        except zenoh.ZError as exc:  # a missing dictionary or certificate file is named in it
             raise TransportError(f"cannot start the router (listen={list(self.listen)}): {exc}") from None
         self.zid = str(self._session.zid())
 
