@@ -83,6 +83,7 @@ __all__ = [
     "read_run",
     "read_run_index",
     "repair_results",
+    "last_row",
     "run_outcome",
     "RUN_INDEX_NAME",
     "SCENE_FILE_NAME",
@@ -917,6 +918,19 @@ def read_results(path: str | os.PathLike) -> dict[str, Any]:
             raise ResultsError(f"cannot read results file {path}: {'; '.join(errors)}") from exc
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def last_row(path: str | os.PathLike, name: str) -> tuple[int, Any] | None:
+    """(rows, last row) of series ``name`` of a results file, read as an SWMR reader while its writer
+    writes (only that series' extent and last row: cheap to poll), or None while the file or the
+    series is not there or has no row yet (a soak benchmark follows a run's steps with it)."""
+    try:
+        with h5py.File(path, "r", swmr=True) as f:
+            ds = f[name]
+            n = int(ds.shape[0])
+            return (n, ds[n - 1]) if n else None
+    except (OSError, KeyError, RuntimeError):
+        return None
 
 
 def repair_results(path: str | os.PathLike, reason: str) -> bool:
