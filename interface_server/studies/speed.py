@@ -461,7 +461,12 @@ def format_stability_table(rows: list[StabilityRow], scene_name: str, crit: dict
 # ----------------------------------------------------------------------------- bdcouple.studies entry points
 def speed_accuracy(out_dir: Path, *, scene: str | None = None, radius: str | None = None, duration: str | None = None,
                    repeats: int = 1, progress: bool = False, **_) -> None:
-    """``bdcouple study speed-accuracy``."""
+    """``bdcouple study speed-accuracy`` (a pulse-loaded scene: the fracture study, :mod:`.spall_speed`)."""
+    from interface_server.studies.spall_speed import is_fracture_scene, run_spall_speed
+
+    if scene and is_fracture_scene(scene):
+        run_spall_speed(out_dir, scene, radius=radius, progress=progress)
+        return
     run_speed_accuracy(out_dir, duration=duration, repeats=repeats, radius=radius, progress=progress,
                        **({"scene_name": scene} if scene else {}))
 
