@@ -70,3 +70,15 @@ def test_every_option_has_help_and_every_command_examples():
                 if not isinstance(a, argparse._HelpAction) and not a.help]
         assert not bare, f"bdcouple {name}: arguments without help: {bare}"
         assert sp.epilog and "examples:" in sp.epilog and f"bdcouple {name}" in sp.epilog, f"{name}: no examples"
+
+
+def test_dem_ranks_flag_is_the_scene_field():
+    """``bdcouple dem --ranks N`` is ``--set dem.ranks=N`` (after the --set lines: the flag wins)."""
+    from common.cli.main import build_parser, participant_overrides
+    from common.io.scene import load_scene
+
+    a = build_parser().parse_args(["dem", "--scene", "validation-tension", "--run-id", "r", "--out", "o",
+                                   "--set", "dem.engine=lammps", "--set", "dem.ranks=3", "--ranks", "2"])
+    assert load_scene(a.scene, participant_overrides(a)).dem.ranks == 2
+    b = build_parser().parse_args(["cnem", "--scene", "validation-tension", "--run-id", "r", "--out", "o"])
+    assert participant_overrides(b) == [] and not hasattr(b, "ranks")

@@ -99,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="an endpoint to dial (another process's --listen, or the router's); repeatable")
         q.add_argument("--resume-step", type=int, default=None, metavar="N",
                        help="restart from this process's checkpoint of step N in --out (the same --run-id)")
+        if role == "dem":
+            q.add_argument("--ranks", type=int, default=None, metavar="N",
+                           help="the LAMMPS engine on N MPI ranks (dem.ranks; started under mpiexec -n N unless "
+                                "already under MPI)")
         q.add_argument("--mode", choices=["peer", "client"], default=None,
                        help="peer: direct links (default: the scene's transport.mode); client: through a router "
                             "(bdcouple router), --connect its endpoint")
@@ -296,6 +300,12 @@ def _time_split_lines(ts: dict | None) -> list[str]:
     return lines
 
 
+def participant_overrides(a) -> list[str]:
+    """A process's --set lines, with ``--ranks N`` as ``dem.ranks=N`` (after them: the flag wins)."""
+    ranks = getattr(a, "ranks", None)
+    return list(a.overrides) + ([f"dem.ranks={ranks}"] if ranks is not None else [])
+
+
 def _cmd_participant(a) -> int:
     from common.io.scene import load_scene
     from common.runtime.participant import ParticipantArgs
@@ -305,7 +315,7 @@ def _cmd_participant(a) -> int:
     guard_process()  # SIGTERM/SIGHUP/SIGINT and the launcher's death: a clean stop, files closed
     from common.transport import links
 
-    scene = load_scene(a.scene, a.overrides)
+    scene = load_scene(a.scene, participant_overrides(a))
     t = scene.transport
     links.configure(links.from_options(
         a.command, a.mode or t.mode, t.handshake_timeout, tls=a.tls if a.tls is not None else t.tls,
