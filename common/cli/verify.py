@@ -22,7 +22,7 @@ VERIFICATIONS = {
     "strength": ("the strength calibration on fresh packings, both criteria (section 9)", "5-15 min"),
     "spall": ("the spall bar against the 1D theory (section 9)", "~3 min"),
     "fuzz": ("the decoder, every message validator and the scene loader on 10^5 hypothesis cases "
-             "(BDCOUPLE_FUZZ_CASES, BDCOUPLE_FUZZ_SEED)", "~10 min"),
+             "(BDCOUPLE_FUZZ_CASES, BDCOUPLE_FUZZ_SEED)", "~11 min"),
 }
 
 
