@@ -107,3 +107,24 @@ def test_the_router_listens_on_loopback_by_default():
                                                                      "tls_key": "r.key"})
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 3000
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+
+
+def test_bdcouple_run_stays_on_loopback_whatever_the_scene_says_for_hand_started_processes(tmp_path):
+    """A scene written for a deployment (client mode, TLS, mutual, a password) still runs with
+    `bdcouple run`: the launcher gives its processes plain peers on loopback (the run key signs)."""
+    import subprocess
+
+    from common.transport.certs import make_certificates
+
+    make_certificates(tmp_path / "certs")
+    out = subprocess.run(BDCOUPLE + ["run", "chain1d-step", "--set", "time.duration=5us", "--set", "transport.mode=client",
+                                     "--set", f"transport.tls={tmp_path / 'certs'}", "--set", "transport.tls_mutual=true",
+                                     "--set", f"transport.password_file={tmp_path / 'certs' / 'dem.password'}",
+                                     "--run-dir", str(tmp_path / "run"), "--no-progress"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    import h5py
+
+    for role in ROLES:
+        with h5py.File(tmp_path / "run" / f"{role}.h5", "r") as f:
+            assert f.attrs["status"] == "ok"

@@ -459,7 +459,9 @@ def launch(scene: Scene, out_root: Path, *, progress: bool = True, run_dir: Path
             pgid = None
             for role in scene.roles:
                 ep_args = ["--listen", endpoint] if role == leader else ["--connect", endpoint]
-                ep_args += ["--mode", "peer"]  # on loopback, whatever the scene's transport.mode (hand-started runs)
+                # on loopback, whatever the scene's transport section says for hand-started runs (mode, TLS,
+                # passwords): the run key signs every message instead
+                ep_args += ["--mode", "peer", "--tls", "", "--password-file", ""]
                 cmd = base + [role, "--scene", str(scene_path), "--run-id", run_id, "--out", str(run_dir)] + ep_args
                 if resume is not None:
                     cmd += ["--resume-step", str(resume.step)]

@@ -115,7 +115,7 @@ def from_options(role: str, mode: str, connect_timeout: float, tls: str = "", tl
     if auth and mode != "client":
         raise TransportError("a password (transport.password_file) authenticates a client to its router: "
                              "use it with transport.mode = \"client\"")
-    return Links(mode=mode, connect_timeout=connect_timeout, tls_mutual=bool(tls_mutual), **files, **auth)
+    return Links(mode=mode, connect_timeout=connect_timeout, tls_mutual=bool(tls_mutual and tls), **files, **auth)
 
 
 _CURRENT = Links()
