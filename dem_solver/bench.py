@@ -73,8 +73,8 @@ def _measure_one(n: int, steps: int) -> dict:
 
 def _fracture_costs(state, bonds, steps: int) -> dict:
     """The breakable bonds' kernel (no bond reaches its strength, so every one is checked and none
-    breaks) against the elastic one over the same bonds, interleaved, medians; the Hertz contacts'
-    pass (rebuild share over ``steps`` passes under a small random motion)."""
+    breaks) against the elastic one over the same bonds, interleaved (4 x ``steps`` rounds), medians;
+    the Hertz contacts' pass (rebuild share over ``steps`` passes under a small random motion)."""
     from dem_solver.bonds import BondForceField
     from dem_solver.contacts import ContactField, ContactMaterial
     from dem_solver.failure import BondFailure, BreakableBondField
@@ -90,18 +90,26 @@ def _fracture_costs(state, bonds, steps: int) -> dict:
                                                                           volume=vol))}
 
     def one(field):
-        t0 = time.perf_counter()
+        # this thread's CPU time (serial kernels): a wall clock also counts the turns of the other
+        # processes of a shared machine, which at a load of 5-7 on 2 cores fall inside most 1.4 ms calls
+        t0 = time.thread_time()
         field.forces(s.x, s.q, f, t)
         if isinstance(field, BreakableBondField):
             field.end_pass(s.x, s.q)
-        return time.perf_counter() - t0
+        return time.thread_time() - t0
 
     times = {k: [] for k in fields}
     for k, fl in fields.items():
         one(fl)                                                          # compile
-    for _ in range(max(steps, 11)):
-        for k, fl in fields.items():
-            times[k].append(one(fl))
+    # a few per cent between kernels of milliseconds on a shared machine: 50 rounds in a fixed order
+    # scattered them by +-20 % at 5000 particles (a round is about a scheduler's time slice, so the
+    # other processes' turns can fall on the same kernel round after round): more rounds, each in a
+    # random order
+    names = list(fields)
+    order = np.random.default_rng(2)
+    for _ in range(max(4 * steps, 101)):
+        for k in order.permutation(names):
+            times[k].append(one(fields[k]))
     med = {k: float(np.median(v)) for k, v in times.items()}
     out = {"failure_normal_overhead": med["normal"] / med["elastic"] - 1.0,
            "failure_hydrostatic_overhead": med["hydrostatic"] / med["elastic"] - 1.0}

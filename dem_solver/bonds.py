@@ -150,9 +150,16 @@ def _energy(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight):
 @numba.njit(inline="always", **_JIT)
 def _resultants(b, i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight):
     """(i, j, F_j, T_i, T_j) of bond b from its kinematics."""
-    wb = weight[b]
     fa = EA[b] * (L - L0[b]) / L0[b]
-    ks = 6.0 * EI[b] / (L * L)
+    kb = 2.0 * EI[b] / L
+    return _resultants_of(i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, fa, kb, EI[b], GJ[b], weight[b])
+
+
+@numba.njit(inline="always", **_JIT)
+def _resultants_of(i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, fa, kb, EIb, GJb, wb):
+    """:func:`_resultants` from the bond's axial force fa = EA (L - L0) / L0 and kb = 2 EI / L, which a
+    caller that needs them too (the failure check) computes once; EIb, GJb, wb the bond's EI, GJ, weight."""
+    ks = 6.0 * EIb / (L * L)
     sx = t1x + t2x
     sy = t1y + t2y
     sz = t1z + t2z
@@ -160,8 +167,7 @@ def _resultants(b, i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, E
     fx = wb * (-fa * ex + ks * (sy * ez - sz * ey))
     fy = wb * (-fa * ey + ks * (sz * ex - sx * ez))
     fz = wb * (-fa * ez + ks * (sx * ey - sy * ex))
-    kb = 2.0 * EI[b] / L
-    mt = GJ[b] * psi / L
+    mt = GJb * psi / L
     tix = wb * (-kb * (2.0 * t1x + t2x) + mt * ex)
     tiy = wb * (-kb * (2.0 * t1y + t2y) + mt * ey)
     tiz = wb * (-kb * (2.0 * t1z + t2z) + mt * ez)

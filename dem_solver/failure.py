@@ -23,6 +23,10 @@ energy, so that kinetic + elastic + released energy still equals the work of the
 :func:`bond_forces_failure` is the kernel (a range of bonds, unsigned index, as
 :func:`dem_solver.bonds.bond_forces_range`); :class:`BreakableBondField` the force field that
 uses it; :func:`bond_stress_reference` the plain-Python reference of the stress for the tests.
+The kernel screens the ``normal`` stress in the forces' own terms (:func:`_normal_may_exceed`: the
+axial force and 2 EI / L it computes anyway, two per-bond constants, squares; no division, no square
+root) and evaluates the section stress only for the bonds within FILTER_MARGIN of their strength, so
+its decisions are the stress's own; the ``hydrostatic`` end pass screens the particles likewise.
 """
 from __future__ import annotations
 
@@ -33,7 +37,7 @@ import numba
 import numpy as np
 
 from dem_solver.bonds import (BondForceField, _JIT, _add_bond, _bond_kinematics, _bond_resultants, _energy,
-                              _ref_kinematics, _resultants, incidence)
+                              _ref_kinematics, _resultants_of, incidence)
 from dem_solver.state import BondSet
 
 #: Stress measures by kernel code: the ``beam_stress`` criterion's two, and ``hydrostatic``.
@@ -41,17 +45,23 @@ STRESS_MODES = {"normal": 1, "von_mises": 2, "hydrostatic": 3}
 
 
 @numba.njit(inline="always", **_JIT)
-def _section_stress(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, A, I, J, r_b, mode):
-    """The bond's failure stress (Pa) from its kinematics (module doc)."""
-    fa = EA[b] * (L - L0[b]) / L0[b]
-    kb = 2.0 * EI[b] / L
+def _moment2(t1x, t1y, t1z, t2x, t2y, t2z):
+    """The larger of |2 th_i + th_j|^2 and |th_i + 2 th_j|^2 (the end moments over 2 EI / L, squared)."""
     mix = 2.0 * t1x + t2x
     miy = 2.0 * t1y + t2y
     miz = 2.0 * t1z + t2z
     mjx = t1x + 2.0 * t2x
     mjy = t1y + 2.0 * t2y
     mjz = t1z + 2.0 * t2z
-    mm = kb * math.sqrt(max(mix * mix + miy * miy + miz * miz, mjx * mjx + mjy * mjy + mjz * mjz))
+    return max(mix * mix + miy * miy + miz * miz, mjx * mjx + mjy * mjy + mjz * mjz)
+
+
+@numba.njit(inline="always", **_JIT)
+def _section_stress(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, A, I, J, r_b, mode):
+    """The bond's failure stress (Pa) from its kinematics (module doc)."""
+    fa = EA[b] * (L - L0[b]) / L0[b]
+    kb = 2.0 * EI[b] / L
+    mm = kb * math.sqrt(_moment2(t1x, t1y, t1z, t2x, t2y, t2z))
     sigma = fa / A[b] + mm * r_b[b] / I[b]
     if mode == 1:
         return sigma
@@ -62,6 +72,33 @@ def _section_stress(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, A, 
     tau = abs(GJ[b] * psi / L) * r_b[b] / J[b] + 4.0 * shear / (3.0 * A[b])
     sp = max(sigma, 0.0)
     return math.sqrt(sp * sp + 3.0 * tau * tau)
+
+
+#: the ``normal`` filter's relative margin: a bond whose section stress is below (1 - margin) sigma_t by the
+#: filter's arithmetic cannot exceed sigma_t by the stress's own (their round-off is ~1e-15 of the terms)
+FILTER_MARGIN = 1e-9
+
+
+@numba.njit(inline="always", **_JIT)
+def _normal_may_exceed(fa, kb, m2, g, fc):
+    """Whether the ``normal`` stress may exceed the strength: the filter of the bond kernel. From the axial
+    force fa = EA (L - L0) / L0 and kb = 2 EI / L the forces need anyway, m2 of :func:`_moment2` and the
+    bond's two constants (:func:`normal_constants`) g = r_b A / I (1/m) and fc = (1 - margin) sigma_t A (N):
+    A sigma = fa + kb g sqrt(m2), so sigma > (1 - margin) sigma_t is fa + kb g sqrt(m2) > fc, i.e. with
+    d = fc - fa: d < 0 or (kb g)^2 m2 > d^2 (no square root, no division: both sides squared are >= 0 when
+    d >= 0). False for a NaN stress (which breaks nothing, as the stress's comparison says)."""
+    d = fc - fa
+    h = kb * g
+    return d < 0.0 or h * h * m2 > d * d
+
+
+def normal_constants(bonds: BondSet, strength: np.ndarray) -> np.ndarray:
+    """The ``normal`` filter's per-bond constants (m, 2): g = r_b A / I (1/m) and fc = (1 - FILTER_MARGIN)
+    sigma_t A (N), about the axial force that alone breaks the bond (:func:`_normal_may_exceed`); one array,
+    so the kernel reads one stream of 16 bytes per bond where the stress's A, I, r_b and strength are four."""
+    A = np.asarray(bonds.A, float)
+    return np.ascontiguousarray(np.stack([np.asarray(bonds.r_b, float) * A / np.asarray(bonds.I, float),
+                                          (1.0 - FILTER_MARGIN) * np.asarray(strength, float) * A], axis=1))
 
 
 @numba.njit(**_JIT)
@@ -75,12 +112,15 @@ def bond_stress(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, A, I, J, r_
 
 @numba.njit(**_JIT)
 def bond_forces_failure(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, b0, b1, alive, A, I, J, r_b,
-                        strength, mode, f_out, t_out, want_energy, u_out, broken, n_broken, released, virial):
+                        strength, crit, mode, f_out, t_out, want_energy, u_out, broken, n_broken, released, virial):
     """Add the forces of the alive bonds b0 <= b < b1 to f_out, t_out (n, 3), breaking those whose
     stress exceeds ``strength`` (m,) Pa.
 
     alive (m,) uint8 (1 = bonded; a broken bond is set to 0 and skipped for good); A, I, J, r_b (m,)
-    the beam sections; mode 1 ``normal`` or 2 ``von_mises``; with want_energy, u_out[b] gets each
+    the beam sections; mode 1 ``normal`` or 2 ``von_mises`` (the stress of :func:`_section_stress`; the
+    normal one only for the bonds that pass the filter :func:`_normal_may_exceed` with crit (m, 2),
+    :func:`normal_constants`: from the axial force and bending factor the forces use, no division or square
+    root, and the decisions are the stress's own); with want_energy, u_out[b] gets each
     bond's weighted energy (0 for a broken one). broken (m,) int64 receives the indices of the bonds
     broken, in order, at broken[n_broken[0]:] (n_broken (1,) int64 advanced); released (1,) gains
     their weighted elastic energy at breaking, J. Mode 3 (``hydrostatic``) checks no bond here: it adds
@@ -96,14 +136,29 @@ def bond_forces_failure(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, wei
             continue
         i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi = _bond_kinematics(
             b, x, q, pairs, d0_i, d0_j, m0_i, m0_j)
+        fa = EA[b] * (L - L0[b]) / L0[b]
+        kb = 2.0 * EI[b] / L
+        # the end moments over kb before the branches: the torques' own (computed once)
+        mix = 2.0 * t1x + t2x
+        miy = 2.0 * t1y + t2y
+        miz = 2.0 * t1z + t2z
+        mjx = t1x + 2.0 * t2x
+        mjy = t1y + 2.0 * t2y
+        mjz = t1z + 2.0 * t2z
         if mode == 3:
-            nl = EA[b] * (L - L0[b]) / L0[b] * L
+            nl = fa * L
             virial[i] += nl
             virial[j] += nl
-            s = 0.0
+            brk = False
+        elif mode == 1 and not _normal_may_exceed(
+                fa, kb, max(mix * mix + miy * miy + miz * miz, mjx * mjx + mjy * mjy + mjz * mjz), crit[b, 0],
+                crit[b, 1]):
+            brk = False
         else:
-            s = _section_stress(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, A, I, J, r_b, mode)
-        if mode != 3 and s > strength[b]:
+            # von Mises, or a normal stress within the filter's margin of the strength: the stress decides
+            brk = _section_stress(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, A, I, J, r_b,
+                                  mode) > strength[b]
+        if brk:
             # still acts in this step's last half-kick; removed after it (remove_broken_forces)
             alive[b] = 0
             released[0] += _energy(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
@@ -113,24 +168,26 @@ def bond_forces_failure(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, wei
                 u_out[b] = 0.0
         elif want_energy:
             u_out[b] = _energy(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
-        i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz = _resultants(
-            b, i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
+        i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz = _resultants_of(
+            i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, fa, kb, EI[b], GJ[b], weight[b])
         _add_bond(f_out, t_out, i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz)
 
 
 @numba.njit(**_JIT)
 def break_hydrostatic(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, alive, virial, volume, strength,
-                      weakest, inc_ptr, inc_bond, broken, n_broken, released):
+                      threshold, inc_ptr, inc_bond, broken, n_broken, released):
     """The ``hydrostatic`` criterion (André et al. 2013): a particle whose hydrostatic stress
     virial[p] / (6 V_p) (the trace of its virial stress (1/(2 V_p)) sum_b sym(r (x) f) over 3; V_p its
     sphere's volume over the packing's compactness) exceeds the micro strength breaks all its bonds
     (strength[b] the bond's, the lower of its two ends' decides). Visits only the bonds of the
-    particles over the strength (weakest[p] (n,) the least strength of p's bonds: below it, p is skipped
-    without visiting them); books their energy and records them as the bond kernel does."""
+    particles over the strength: a particle with virial[p] <= threshold[p] (n,), (1 - FILTER_MARGIN) 6 V_p times
+    the least strength of its bonds, is skipped without a division or a visit of its bonds (the filter's
+    margin makes it pass every particle the stress's own comparison could break); books their energy and
+    records them as the bond kernel does."""
     for p in range(virial.shape[0]):
-        sh = virial[p] / (6.0 * volume[p])
-        if not sh > weakest[p]:
+        if not virial[p] > threshold[p]:
             continue
+        sh = virial[p] / (6.0 * volume[p])
         for k in range(inc_ptr[p], inc_ptr[p + 1]):
             b = inc_bond[k]
             if alive[b] == 0 or not sh > strength[b]:
@@ -250,6 +307,8 @@ class BreakableBondField(BondForceField):
         self.failure = failure
         self._sec = (np.ascontiguousarray(bonds.A), np.ascontiguousarray(bonds.I), np.ascontiguousarray(bonds.J),
                      np.ascontiguousarray(bonds.r_b))
+        # the normal criterion's per-bond constants (the strengths are fixed once the field is built)
+        self._crit = normal_constants(bonds, failure.strength) if failure.mode == "normal" else np.zeros((1, 2))
         self._dummy = np.zeros(1)
         self._removed = 0
         self._hydro = failure.mode == "hydrostatic"
@@ -258,10 +317,12 @@ class BreakableBondField(BondForceField):
                 raise ValueError(f"the hydrostatic criterion needs {n} particle volumes")
             self._virial = np.zeros(n)
             self._inc = incidence(bonds.pairs, n)[:2]
-            # each particle's weakest bond (the strengths are fixed once the field is built)
-            self._weakest = np.full(n, np.inf)
-            np.minimum.at(self._weakest, bonds.pairs[:, 0], failure.strength)
-            np.minimum.at(self._weakest, bonds.pairs[:, 1], failure.strength)
+            # each particle's weakest bond (the strengths are fixed once the field is built), as the virial
+            # below which break_hydrostatic skips the particle
+            weakest = np.full(n, np.inf)
+            np.minimum.at(weakest, bonds.pairs[:, 0], failure.strength)
+            np.minimum.at(weakest, bonds.pairs[:, 1], failure.strength)
+            self._threshold = (1.0 - FILTER_MARGIN) * 6.0 * failure.volume * weakest
         else:
             self._virial = self._dummy
 
@@ -275,15 +336,15 @@ class BreakableBondField(BondForceField):
         (their forces still act through this step's last half-kick, as the bond criteria's do)."""
         if self._hydro:
             fl = self.failure
-            break_hydrostatic(x, q, *self._args, fl.alive, self._virial, fl.volume, fl.strength, self._weakest, *self._inc,
-                              fl.broken, fl._count, fl.released)
+            break_hydrostatic(x, q, *self._args, fl.alive, self._virial, fl.volume, fl.strength, self._threshold,
+                              *self._inc, fl.broken, fl._count, fl.released)
 
     def _run(self, x, q, b0, b1, f_out, t_out, energy) -> None:
         fl = self.failure
         want = energy is not None
-        bond_forces_failure(x, q, *self._args, b0, b1, fl.alive, *self._sec, fl.strength, STRESS_MODES[fl.mode],
-                            f_out, t_out, want, energy if want else self._dummy, fl.broken, fl._count, fl.released,
-                            self._virial)
+        bond_forces_failure(x, q, *self._args, b0, b1, fl.alive, *self._sec, fl.strength, self._crit,
+                            STRESS_MODES[fl.mode], f_out, t_out, want, energy if want else self._dummy, fl.broken,
+                            fl._count, fl.released, self._virial)
 
     def forces(self, x, q, f_out=None, t_out=None):
         f_out = np.empty((self.n, 3)) if f_out is None else f_out

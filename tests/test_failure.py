@@ -111,6 +111,67 @@ def test_kernel_stress_matches_the_reference(mode):
     assert np.abs(got - ref).max() < 1e-12 * np.abs(ref).max()
 
 
+def broken_set(b, n, x, q, strength, mode="normal", vol=None):
+    """The bonds one pass of the kernel breaks at x, q with per-bond strengths (a fresh field)."""
+    field = BreakableBondField(b, n, BondFailure(strength, mode, volume=vol))
+    f, t = np.zeros((n, 3)), np.zeros((n, 3))
+    field.begin_pass()
+    field.add_forces(x, q, range(0, b.m), f, t)
+    field.end_pass(x, q)
+    return set(field.failure.broken[:field.failure.count].tolist())
+
+
+@pytest.mark.parametrize("load", ["random", "stretch"])
+def test_normal_filter_keeps_the_stress_decisions(load):
+    """The kernel checks the normal stress by a filter in the forces' own terms (fa + kb g sqrt(m2) against
+    (1 - 1e-9) sigma_t A, squared: no division, no square root) and the section stress only past it, so
+    its decisions are the stress's own to the last bit: a bond at exactly its stress holds, one a single
+    ulp weaker breaks. Both branches of the filter: random motions (bending decides, d > 0) and a pure
+    stretch (the axial force alone exceeds, d < 0). Against the plain-Python reference the decisions
+    agree at strengths 1e-12 off its stress (the round-off between the two: ~1e-15)."""
+    rng = np.random.default_rng(11)
+    st, b = cluster(rng)
+    if load == "random":
+        x = st.x + rng.normal(size=st.x.shape) * 1e-3 * 2 * R
+        q = quat_multiply(quat_from_rotvec(rng.normal(size=st.x.shape) * 1e-3), st.q)
+    else:
+        x = st.x.mean(axis=0) + (1.0 + 1e-3) * (st.x - st.x.mean(axis=0))
+        q = st.q
+    sig = field_of(b, 1e12, n=st.n).stress(x, q)
+    pos = sig > 0
+    assert pos.sum() >= b.m // 3                   # enough bonds at stake (all of them for the stretch)
+    if load == "stretch":
+        # the bending part is round-off: the axial term decides
+        assert np.all(np.abs(sig / (E_MU * ((np.linalg.norm(x[b.pairs[:, 1]] - x[b.pairs[:, 0]], axis=1)
+                                                - b.L0) / b.L0)) - 1.0) < 1e-9)
+    never = np.full(b.m, 1e12)
+    at = np.where(pos, sig, never)
+    assert broken_set(b, st.n, x, q, at) == set()
+    ulp_below = np.where(pos, np.nextafter(sig, -np.inf), never)
+    assert broken_set(b, st.n, x, q, ulp_below) == set(np.flatnonzero(pos).tolist())
+    ref = bond_stress_reference(x, q, b)
+    for fac, expect in ((1.0 - 1e-12, pos), (1.0 + 1e-12, np.zeros(b.m, bool))):
+        assert broken_set(b, st.n, x, q, np.where(pos, fac * ref, never)) == set(np.flatnonzero(expect).tolist())
+    # mixed strengths: each bond as its own stress decides
+    mixed = np.where(pos, sig * rng.choice([1.0 - 1e-10, 1.0 + 1e-10], b.m), never)
+    assert broken_set(b, st.n, x, q, mixed) == set(np.flatnonzero(sig > mixed).tolist())
+
+
+def test_hydrostatic_filter_keeps_the_stress_decisions():
+    """The particles' filter (virial against (1 - 1e-9) 6 V times their weakest bond's strength, no
+    division) passes every particle the hydrostatic stress could break: one stretched bond (each
+    particle's virial a single term, so the reference's stress is the kernel's to the bit) holds at
+    a strength equal to that stress and breaks at one a single ulp below."""
+    rng = np.random.default_rng(12)
+    st, b, e = pair(rng.normal(size=3))
+    vol = np.full(2, 4.0 / 3.0 * np.pi * R**3 / 0.63)
+    x = st.x + np.outer([0.0, 1.0], 1e-4 * b.L0[0] * e)
+    sh = BreakableBondField(b, 2, BondFailure(np.ones(1), "hydrostatic", volume=vol)).stress(x, st.q)
+    assert sh[0] == sh[1] > 0
+    assert broken_set(b, 2, x, st.q, np.full(1, sh[0]), "hydrostatic", vol) == set()
+    assert broken_set(b, 2, x, st.q, np.full(1, np.nextafter(sh[0], 0.0)), "hydrostatic", vol) == {0}
+
+
 def test_broken_bonds_carry_no_force_and_book_their_energy():
     """Strengths between the bonds' stresses: exactly the bonds above break, the forces are those of
     the others, and the released energy is the broken bonds' energy at that configuration."""
