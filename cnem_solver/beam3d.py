@@ -69,7 +69,7 @@ from common.numerics.model1d import default_checkpoints
 from common.numerics.sampling import energy_sample, load_checkpoints
 from common.numerics.scni import NodalIntegration, cell_stiffness, lame, lumped_mass, scni, stiffness
 from common.numerics.spmv import SymmetricBlockMatrix
-from common.numerics.weights import continuum_weight
+from common.numerics.weights import side_weight
 from cnem_solver.nodes import NodeSet, NotchedBox, cylinder_nodes, notched_box_nodes
 
 log = logging.getLogger(__name__)
@@ -242,12 +242,13 @@ class CnemBeam3D:
         return energy_scale(self.scene, self.kinetic_energy())
 
     def bridge_description(self) -> dict:
-        """ids, positions (nb, 3) m, weighted nodal masses (nb,) kg, dt_crit s (weighted system), spacing m."""
+        """ids, positions (nb, 3) m, weighted nodal masses (nb,) kg, their weights (nb,), dt_crit s (weighted
+        system), spacing m."""
         if not self.coupled:
             raise SceneError("model", self.scene.model, "coupled for a bridge description")
         d = self.bridge
         return {"ids": d.astype(np.int64), "positions": self.x0[d].copy(), "masses": self.mass[0::3][d].copy(),
-                "dt_crit": self.critical_dt(), "spacing": float(self.nodes.h)}
+                "weights": self.alpha[d].copy(), "dt_crit": self.critical_dt(), "spacing": float(self.nodes.h)}
 
     def start(self, dt: float) -> None:
         if not dt > 0:
@@ -555,8 +556,7 @@ def _bridge_weights(scene: Scene, x: np.ndarray, h: float) -> tuple[np.ndarray, 
     support meets it) and the in-zone flags."""
     b0, b1 = scene.bridge
     cp = scene.coupling
-    s = np.minimum((x[:, 0] - b0) / (b1 - b0), 1.0)
-    alpha = continuum_weight(s, cp.weight, cp.eps, cp.alpha)
+    alpha = side_weight("cnem", x[:, 0], (b0, b1), cp.weight, cp.eps, cp.alpha)
     bridge = np.flatnonzero(x[:, 0] >= b0 - 1.5 * h).astype(np.int64)
     in_zone = (x[:, 0] >= b0) & (x[:, 0] <= b1 + 1e-9 * scene.geometry.length)
     return alpha, bridge, in_zone

@@ -175,12 +175,14 @@ class Beam3D:
         return energy_scale(self.scene, self.state.kinetic_energy())
 
     def bridge_description(self) -> dict:
-        """ids, positions (nb, 3) m, weighted masses (nb,) kg, dt_crit s (weighted system), spacing m."""
+        """ids, positions (nb, 3) m, weighted masses (nb,) kg, their weights (nb,), dt_crit s (weighted system),
+        spacing m."""
         if not self.coupled:
             raise SceneError("model", self.scene.model, "coupled for a bridge description")
         d = self.bridge
         return {"ids": d.astype(np.int64), "positions": self.state.x[d].copy(), "masses": self.wmass[d].copy(),
-                "dt_crit": self.critical_dt(), "spacing": 2.0 * self.scene.dem.mean_radius}
+                "weights": self.w_particle[d].copy(), "dt_crit": self.critical_dt(),
+                "spacing": 2.0 * self.scene.dem.mean_radius}
 
     def start(self, dt: float) -> None:
         self.dt = float(dt)
@@ -658,14 +660,13 @@ def _bridge_weights(scene: Scene, x: np.ndarray, pairs: np.ndarray) -> dict:
     [b0, L], so s is clipped below at 0 (a centre can only sit on b0 by round-off).
     Bridge dofs: :func:`_bridge_particles`.
     """
-    from common.numerics.weights import continuum_weight
+    from common.numerics.weights import side_weight
 
     b0, b1 = scene.bridge
     cp = scene.coupling
 
     def alpha_d(pos):
-        s = np.maximum((pos - b0) / (b1 - b0), 0.0)
-        return 1.0 - continuum_weight(s, cp.weight, cp.eps, cp.alpha)
+        return side_weight("dem", pos, (b0, b1), cp.weight, cp.eps, cp.alpha)
 
     xm = 0.5 * (x[pairs[:, 0], 0] + x[pairs[:, 1], 0])
     return {"w_particle": alpha_d(x[:, 0]), "w_bond": alpha_d(xm), "bridge": _bridge_particles(scene, x),

@@ -78,6 +78,7 @@ class SideData:
     positions: np.ndarray  # (nb, dim) m
     masses: np.ndarray  # (nb,) kg, weighted
     dt_crit: float  # s
+    weights: np.ndarray | None = None  # (nb,) the dofs' weights (protocol version 2; None: not sent)
 
     @classmethod
     def from_message(cls, role: str, msg: dict) -> "SideData":
@@ -97,7 +98,12 @@ class SideData:
             raise ProtocolError(f"{role}: weighted masses must be positive and finite")
         if not dt > 0:
             raise ProtocolError(f"{role}: critical time step must be positive, got {dt}")
-        return cls(ids, pos, m, dt)
+        w = msg.get("weights")
+        if w is not None:
+            w = np.asarray(w, dtype=float)
+            if w.shape != (ids.size,):
+                raise ProtocolError(f"{role}: bridge weights of shape {w.shape}, ids {ids.shape}")
+        return cls(ids, pos, m, dt, w)
 
 
 class Coupler:

@@ -82,7 +82,7 @@ def main(args: ParticipantArgs) -> None:
             info = {"cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
                     "energy_scale": sum(float(hellos[r].get("energy_scale", 0.0)) for r in P.SOLVER_ROLES)}
             for role in P.SOLVER_ROLES:
-                tr.publish(P.to_solver(role), P.setup(dt, n_steps, scene.bridge, info))
+                tr.publish(P.to_solver(role), P.setup(dt, n_steps, scene.bridge, info, version=hellos[role]["version"]))
             log.info("dt = %.4g s (critical: dem %.4g s, cnem %.4g s), %d steps, Cond(A) = %.4g",
                      dt, sides["dem"].dt_crit, sides["cnem"].dt_crit, n_steps, coupler.cond_A)
 

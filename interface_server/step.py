@@ -59,10 +59,39 @@ class Correction:
     residual: float | None
 
 
+#: how far a bridge dof's weight may lie from the scene's law (round-off of the law's cubic, 1e-15, with
+#: room for an adapter computing it its own way)
+WEIGHT_TOL = 1e-9
+
+
+def check_weights(role: str, side: SideData, scene) -> None:
+    """The weights a solver sent with its bridge (protocol version 2) are the scene's weight law at
+    the dofs' positions (:func:`common.numerics.weights.side_weight`; a dof within 1e-9 L of a zone
+    end may take either side's value, the 1D models' rule); ProtocolError naming the sender, the
+    worst dof and both values otherwise: a model weighted by another law would couple silently wrong."""
+    from common.errors import ProtocolError
+    from common.numerics.weights import side_weight
+
+    if side.weights is None:
+        return
+    cp, x = scene.coupling, side.positions[:, 0]
+    law = [side_weight(role, x, scene.bridge, cp.weight, cp.eps, cp.alpha, snap=snap)
+           for snap in (0.0, 1e-9 * scene.geometry.length)]
+    off = np.minimum(np.abs(side.weights - law[0]), np.abs(side.weights - law[1]))
+    if off.max() > WEIGHT_TOL:
+        k = int(np.argmax(off))
+        raise ProtocolError(f"{role}: bridge weights are not the scene's weight law ({cp.weight}, eps = {cp.eps:g}, "
+                            f"zone [{scene.bridge[0]:g}, {scene.bridge[1]:g}] m): {int(np.sum(off > WEIGHT_TOL))} "
+                            f"dofs off, the worst at x = {x[k]:.6g} m: {side.weights[k]:.6g}, the law "
+                            f"{law[0][k]:.6g}")
+
+
 class InterfaceStep:
     """The coupler of one run and its per-step solve; ``sides`` maps "cnem" and "dem" to SideData."""
 
     def __init__(self, scene, sides: dict[str, SideData], dt: float):
+        for role, side in sides.items():
+            check_weights(role, side, scene)
         t0 = time.perf_counter()
         self.coupler = build_coupler(scene, sides["cnem"], sides["dem"], dt)
         self.setup_s = time.perf_counter() - t0

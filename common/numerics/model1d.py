@@ -99,6 +99,7 @@ class Model1D:
     checkpoints: list[tuple[str, int, float]]  # (name, node index, x)
     free_end: int | None
     packet: tuple | None = None  # (k, xc, width, amp, direction) when the load is a packet
+    node_weight: np.ndarray | None = None  # (n,) the model's weight at the nodes (1 uncoupled)
 
     # ---------------------------------------------------------------- engine protocol
     @property
@@ -109,12 +110,14 @@ class Model1D:
         return self.sys.critical_dt()
 
     def bridge_description(self) -> dict:
-        """What the interface needs once: dof ids, positions (nb, 1) m, weighted masses (nb,) kg,
-        the zone [b0, b1] m, and the critical time step s."""
+        """What the interface needs once: dof ids, positions (nb, 1) m, weighted masses (nb,) kg, their
+        weights (nb,), the zone [b0, b1] m, and the critical time step s."""
         d = self.bridge_dofs
-        return {"ids": d.astype(np.int64), "positions": self.sys.x[d].reshape(-1, 1).copy(),
-                "masses": self.sys.mass[d].copy(), "dt_crit": self.critical_dt(),
-                "spacing": self.spacing}
+        out = {"ids": d.astype(np.int64), "positions": self.sys.x[d].reshape(-1, 1).copy(),
+               "masses": self.sys.mass[d].copy(), "dt_crit": self.critical_dt(), "spacing": self.spacing}
+        if self.node_weight is not None:
+            out["weights"] = self.node_weight[d].copy()
+        return out
 
     def energy_scale(self) -> float:
         """A scale of the energy this model can hold, J (for blow-up detection): the initial
@@ -293,4 +296,4 @@ def build_model1d(scene, role: str, extent: tuple[float, float], n_cells: int,
         cps.append((name, int(np.argmin(np.abs(x - xc))), float(xc)))
     return Model1D(role=role, scene=scene, sys=sysm, spacing=h, bridge_dofs=bridge,
                    node_overlap=node_overlap, spring_overlap=spring_overlap, checkpoints=cps, free_end=free_end,
-                   packet=packet)
+                   packet=packet, node_weight=w_node)

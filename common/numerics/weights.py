@@ -51,3 +51,22 @@ def continuum_weight(s: np.ndarray, kind: str, eps: float, alpha0: float = 0.5) 
 def discrete_weight(s: np.ndarray, kind: str, eps: float, alpha0: float = 0.5) -> np.ndarray:
     """Discrete weight alpha_D = 1 - alpha(s)."""
     return 1.0 - continuum_weight(s, kind, eps, alpha0)
+
+
+def side_weight(role: str, x: np.ndarray, zone: tuple[float, float], kind: str, eps: float,
+                alpha0: float = 0.5, snap: float = 0.0) -> np.ndarray:
+    """A model's weight at positions x (m) along the axis: the CNEM's alpha(s) with s clipped above at 1
+    (it ends at b1), the DEM's 1 - alpha(s) with s clipped below at 0 (it starts at b0; a centre on b0
+    by round-off keeps the zone's clipped value), s = (x - b0) / (b1 - b0). The law every engine
+    weighs its bridge dofs by, and the interface checks a ``hello``'s ``bridge.weights`` against.
+    ``snap`` (m): a position within it of a zone end is on that end (the 1D models' rule)."""
+    b0, b1 = zone
+    x = np.asarray(x, dtype=float)
+    s = (x - b0) / (b1 - b0)
+    if snap > 0:
+        s = np.where(np.abs(x - b0) < snap, 0.0, np.where(np.abs(x - b1) < snap, 1.0, s))
+    if role == "cnem":
+        return continuum_weight(np.minimum(s, 1.0), kind, eps, alpha0)
+    if role == "dem":
+        return discrete_weight(np.maximum(s, 0.0), kind, eps, alpha0)
+    raise ValueError(f"side_weight: role dem or cnem, not {role!r}")

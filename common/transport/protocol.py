@@ -1,4 +1,4 @@
-"""The bdcouple coupling protocol, version 1 (the spec is docs/protocol.md).
+"""The bdcouple coupling protocol, version 2 (the spec is docs/protocol.md; version 1 is still spoken).
 
 Key expressions are ``bdcouple/<run_id>/<topic>``:
 
@@ -16,7 +16,9 @@ import numpy as np
 
 from common.errors import ParticipantDied, ProtocolError
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+#: versions this build accepts in a hello, and answers in its own: 2 adds the optional ``bridge.weights``
+SUPPORTED_VERSIONS = (1, 2)
 SOLVER_ROLES = ("dem", "cnem")
 ROLES = SOLVER_ROLES + ("interface",)
 
@@ -37,8 +39,10 @@ def hello(role: str, run_id: str, bridge: dict, n_dofs: int, dim: int, energy_sc
     """Handshake: protocol version, role, run id and the bridging-zone description.
 
     ``bridge`` holds ``ids`` (nb,) int64, ``positions`` (nb, dim) float64 m,
-    ``masses`` (nb,) float64 kg (weighted), ``dt_crit`` float s. ``energy_scale`` (J) is
-    the energy the model can be expected to hold (for blow-up detection).
+    ``masses`` (nb,) float64 kg (weighted), ``dt_crit`` float s and (version 2, optional)
+    ``weights`` (nb,) float64, the weight each bridge dof carries, which the interface checks
+    against the scene's weight law. ``energy_scale`` (J) is the energy the model can be expected
+    to hold (for blow-up detection).
     """
     return {"kind": "hello", "version": PROTOCOL_VERSION, "role": role, "run_id": run_id,
             "n_dofs": int(n_dofs), "dim": int(dim), "energy_scale": float(energy_scale), "bridge": bridge}
@@ -55,9 +59,11 @@ def error(reason: str) -> dict:
 
 
 # ---------------------------------------------------------------- interface -> solver
-def setup(dt: float, n_steps: int, zone: tuple[float, float], info: dict | None = None) -> dict:
-    """Handshake answer: the agreed time step (s), the step count and the bridging zone (m)."""
-    return {"kind": "setup", "version": PROTOCOL_VERSION, "dt": float(dt), "n_steps": int(n_steps),
+def setup(dt: float, n_steps: int, zone: tuple[float, float], info: dict | None = None,
+          version: int = PROTOCOL_VERSION) -> dict:
+    """Handshake answer: the agreed time step (s), the step count and the bridging zone (m), in the
+    version the solver's hello spoke (a version-1 adapter gets a version-1 setup)."""
+    return {"kind": "setup", "version": int(version), "dt": float(dt), "n_steps": int(n_steps),
             "zone": [float(zone[0]), float(zone[1])], "info": info or {}}
 
 
@@ -145,6 +151,12 @@ def _bridge(b, msg):
             return f"'{key}' {why}"
     if "spacing" in b and _num(b["spacing"], 0, strict=True):
         return f"'spacing' {_num(b['spacing'], 0, strict=True)}"
+    if "weights" in b:
+        why = _array(b["weights"], "f", 1)
+        if why:
+            return f"'weights' {why}"
+        if b["weights"].shape != b["ids"].shape or not np.all((b["weights"] >= 0) & (b["weights"] <= 1)):
+            return f"'weights' (nb,) in [0, 1], got shape {b['weights'].shape}"
     nb, dim = b["ids"].shape[0], msg.get("dim")
     if b["positions"].shape != (nb, dim) or b["masses"].shape != (nb,):
         return (f"ids (nb,), positions (nb, dim = {dim}), masses (nb,): got {b['ids'].shape}, "
@@ -254,9 +266,9 @@ def expect(msg: dict, kinds: tuple[str, ...], sender: str, run_id: str | None = 
         raise ProtocolError(f"{sender} stopped the run early: {msg.get('reason', '')}")
     if kind not in kinds:
         raise ProtocolError(f"expected {'/'.join(kinds)} from {sender}, got {kind!r}")
-    if kind in ("hello", "setup") and msg.get("version") != PROTOCOL_VERSION:
+    if kind in ("hello", "setup") and msg.get("version") not in SUPPORTED_VERSIONS:
         raise ProtocolError(f"{sender} speaks protocol version {msg.get('version')!r}, this build speaks "
-                            f"{PROTOCOL_VERSION}")
+                            f"{', '.join(map(str, SUPPORTED_VERSIONS))}")
     return msg
 
 
