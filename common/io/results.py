@@ -104,6 +104,13 @@ FLUSH_SECONDS = 0.5
 FLUSH_BYTES = 32 * 2**20
 #: Target size of one chunk of a time series, bytes.
 _CHUNK_BYTES = 64 * 2**10
+#: HDF5 chunk cache of each dataset of a file being written, bytes, with the chunks written whole
+#: evicted first (``rdcc_w0 = 1``): the chunk being filled stays cached, the written ones go. HDF5's
+#: default (1 MiB a dataset) keeps every chunk written until it is full: a writer's resident memory
+#: grew by ~1 MiB per series over its first ~10^5 rows (the DEM of chain1d-step by 23.7 MiB over
+#: 10^5 steps, ``bdcouple bench soak``); with two chunks it is flat after the first of them.
+_CHUNK_CACHE_BYTES = 2 * _CHUNK_BYTES
+_WRITER_CACHE = {"rdcc_nbytes": _CHUNK_CACHE_BYTES, "rdcc_w0": 1.0}
 
 _RESERVED_NAMES = frozenset({"attrs", "dataset_attrs"})
 
@@ -347,7 +354,7 @@ class ResultFile:
             raise output_error(self.path, "create the folder of", exc) from None
         _make_reserve(self.path)
         try:
-            self._f: h5py.File | None = h5py.File(self.path, "w", libver="latest")
+            self._f: h5py.File | None = h5py.File(self.path, "w", libver="latest", **_WRITER_CACHE)
         except (OSError, RuntimeError) as exc:
             release_reserve(self.path)
             raise output_error(self.path, "create results file", exc) from None
@@ -389,7 +396,7 @@ class ResultFile:
                                f"(status flags 0x{flags:02x}; repair_results first)")
         _make_reserve(self.path)
         try:
-            f = h5py.File(self.path, "a", libver="latest")
+            f = h5py.File(self.path, "a", libver="latest", **_WRITER_CACHE)
         except OSError as exc:
             release_reserve(self.path)
             raise ResultsError(f"cannot continue results file {self.path}: {exc}") from exc
