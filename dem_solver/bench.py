@@ -63,6 +63,7 @@ def _measure_one(n: int, steps: int) -> dict:
         out[f"{label}_kernel_ms"] = 1e3 * kern_s
         out[f"{label}_bond_updates_per_s"] = bonds.m / kern_s
     out.update(_fracture_costs(state, bonds, steps))
+    out.update(_contact_steps(state, bonds, steps))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     out["peak_rss_MiB"] = rss / 1024
     out["rss_per_particle_KiB"] = (rss - min(rss_before, rss)) / state.n + 0.0
@@ -74,7 +75,7 @@ def _measure_one(n: int, steps: int) -> dict:
 def _fracture_costs(state, bonds, steps: int) -> dict:
     """The breakable bonds' kernel (no bond reaches its strength, so every one is checked and none
     breaks) against the elastic one over the same bonds, interleaved (4 x ``steps`` rounds), medians;
-    the Hertz contacts' pass (rebuild share over ``steps`` passes under a small random motion)."""
+    the Hertz contacts' pass without a rebuild (the rebuilds: :func:`_contact_steps`)."""
     from dem_solver.bonds import BondForceField
     from dem_solver.contacts import ContactField, ContactMaterial
     from dem_solver.failure import BondFailure, BreakableBondField
@@ -115,16 +116,96 @@ def _fracture_costs(state, bonds, steps: int) -> dict:
            "failure_hydrostatic_overhead": med["hydrostatic"] / med["elastic"] - 1.0}
     contacts = ContactField(s.radius, ContactMaterial(72.5e9, 0.17), bonded=bonds.pairs)
     contacts.add_forces(s.x, s.v, s.w, f, t, 1e-9)                       # compile, first build
-    contacts.rebuild_time = contacts.force_time = 0.0
-    contacts.rebuilds = 0
-    x = s.x.copy()
     t0 = time.perf_counter()
     for _ in range(steps):
-        x += 2e-3 * np.mean(s.radius) * rng.normal(size=x.shape)           # rebuilds now and then
-        contacts.add_forces(x, s.v, s.w, f, t, 1e-9)
+        contacts.add_forces(s.x, s.v, s.w, f, t, 1e-9)                   # the pass alone (rebuilds: _contact_steps)
     total = time.perf_counter() - t0
-    out.update({"contacts_ms": 1e3 * total / steps, "contacts_rebuild_share": contacts.rebuild_time / total,
-                "contacts_rebuilds": contacts.rebuilds, "contacts_vs_bonds": total / steps / med["elastic"]})
+    out.update({"contacts_ms": 1e3 * total / steps, "contacts_vs_bonds": total / steps / med["elastic"]})
+    return out
+
+
+def _contact_steps(state, bonds, steps: int, period: int = 100) -> dict:
+    """Full steps with contacts on: the neighbour-list rebuild's share, and the parallel kernels' speed-up.
+
+    The body drifts rigidly (plus the small random velocities) so that the list is rebuilt every
+    ``period`` steps (the spall bar's rate: 9-11 rebuilds in 1 136 steps, docs/validation.md 10.1);
+    a rigid motion strains no bond, so the steps cost what the loaded ones do. First the production
+    configuration, serial: breakable bonds (``beam_stress``, none reaches its strength) + Hertz
+    contacts, 5 periods; the rebuilds' share of the contact pass and of the step (wall-clock sums over
+    the same steps). Then the parallel kernels (elastic bonds: the breakable ones are serial only;
+    contacts per pair + gather) on one and on two numba threads, alternating every 10 steps so that both
+    meet the same load, medians of the steps without a rebuild; the bond and contact kernels alone
+    likewise. ``load_average`` says how shared the cores were, ``omp_wait_policy`` the OpenMP workers'
+    idling (OMP_WAIT_POLICY: unset, they spin after each parallel region, and on busy cores take the
+    time of the thread that goes on; PASSIVE, they sleep)."""
+    import os
+
+    import numba
+
+    from dem_solver import integrator as vv
+    from dem_solver.contacts import ContactField, ContactMaterial
+    from dem_solver.failure import BondFailure
+
+    dt = 1e-9
+
+    def build(parallel: bool):
+        s = state.copy()
+        s.v[:] = 1e-3 * np.random.default_rng(0).normal(size=s.v.shape)
+        cf = ContactField(s.radius, ContactMaterial(72.5e9, 0.17), bonded=bonds.pairs, parallel=parallel)
+        s.v[:, 0] += 0.5 * cf.skin / (period + 0.5) / dt            # the fastest crosses skin / 2 each period
+        failure = None if parallel else BondFailure(np.full(bonds.m, np.inf))
+        dyn = vv.init(s, bonds, parallel=parallel, failure=failure, contacts=cf)
+        vv.step(s, dyn, dt)                                          # compile, first build
+        cf.rebuild_time = cf.force_time = 0.0
+        cf.rebuilds = 0
+        return s, dyn, cf
+
+    s, dyn, cf = build(False)
+    n_steps = 5 * period
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        vv.step(s, dyn, dt)
+    total = time.perf_counter() - t0
+    contact = cf.rebuild_time + cf.force_time
+    out = {"cstep_serial_ms": 1e3 * total / n_steps, "cstep_rebuilds": cf.rebuilds, "cstep_steps": n_steps,
+           "cstep_rebuild_ms": 1e3 * cf.rebuild_time / max(cf.rebuilds, 1),
+           "cstep_contacts_ms": 1e3 * contact / n_steps,
+           "cstep_rebuild_share_contacts": cf.rebuild_time / contact,
+           "cstep_rebuild_share_step": cf.rebuild_time / total}
+    old = numba.get_num_threads()
+    threads = (1, min(2, numba.config.NUMBA_NUM_THREADS))
+    try:
+        s, dyn, cf = build(True)
+        f, t = np.zeros((s.n, 3)), np.zeros((s.n, 3))
+        step = {nt: [] for nt in threads}
+        kern = {(what, nt): [] for what in ("bonds", "contacts") for nt in threads}
+        for k in range(2 * max(steps, period)):
+            nt = threads[(k // 10) % 2]          # blocks of 10 steps: a spinning OpenMP worker outlives its region
+            numba.set_num_threads(nt)
+            b0 = cf.rebuilds
+            t0 = time.perf_counter()
+            vv.step(s, dyn, dt)
+            if cf.rebuilds == b0:
+                step[nt].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            dyn.field.forces(s.x, s.q, f, t)
+            t1 = time.perf_counter()
+            b0 = cf.rebuilds
+            cf.add_forces(s.x, s.v, s.w, f, t, 0.0)
+            if cf.rebuilds == b0:
+                kern[("contacts", nt)].append(time.perf_counter() - t1)
+            kern[("bonds", nt)].append(t1 - t0)
+    finally:
+        numba.set_num_threads(old)
+    med = {k: float(np.median(v)) for k, v in step.items()}
+    out.update({"cstep_parallel_1_ms": 1e3 * med[threads[0]], "cstep_parallel_2_ms": 1e3 * med[threads[1]],
+                "cstep_speedup_2": med[threads[0]] / med[threads[1]],
+                "cstep_bonds_speedup_2": float(np.median(kern[("bonds", 1)]) / np.median(kern[("bonds", threads[1])])),
+                "cstep_contacts_speedup_2": float(np.median(kern[("contacts", 1)])
+                                                  / np.median(kern[("contacts", threads[1])])),
+                "cstep_pairs": int(cf.pairs.shape[0]), "load_average": os.getloadavg()[0],
+                "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY") or "unset",
+                "threading_layer": numba.threading_layer()})
     return out
 
 
@@ -182,12 +263,26 @@ def format_table(rows: list[dict]) -> str:
     if any("failure_normal_overhead" in r for r in rows):
         lines.append("")
         lines.append("particles  failure check, beam_stress  failure check, hydrostatic  contacts ms  "
-                     "contacts / bonds  rebuild share  rebuilds")
+                     "contacts / bonds")
         for r in rows:
             lines.append(f"{r['particles']:9d}  {100 * r['failure_normal_overhead']:+25.1f} %"
                          f"  {100 * r['failure_hydrostatic_overhead']:+25.1f} %  {r['contacts_ms']:11.2f}"
-                         f"  {r['contacts_vs_bonds']:16.2f}  {100 * r['contacts_rebuild_share']:12.1f} %"
-                         f"  {r['contacts_rebuilds']:8d}")
+                         f"  {r['contacts_vs_bonds']:16.2f}")
+    if any("cstep_serial_ms" in r for r in rows):
+        lines.append("")
+        lines.append("steps with contacts (a rebuild per ~100 steps)  serial: beam_stress + Hertz;  parallel: elastic "
+                     "bonds + Hertz, 1 and 2 threads")
+        lines.append("particles  step ms  rebuilds/steps  rebuild ms  rebuild share: contacts  step  "
+                     "par. 1 thr ms  2 thr ms  speed-up: step  bonds  contacts  load")
+        for r in rows:
+            if "cstep_serial_ms" in r:
+                lines.append(f"{r['particles']:9d}  {r['cstep_serial_ms']:7.2f}"
+                             f"  {r['cstep_rebuilds']:6d}/{r['cstep_steps']:<7d}"
+                             f"  {r['cstep_rebuild_ms']:10.2f}  {100 * r['cstep_rebuild_share_contacts']:22.1f} %"
+                             f"  {100 * r['cstep_rebuild_share_step']:4.1f} %  {r['cstep_parallel_1_ms']:13.2f}"
+                             f"  {r['cstep_parallel_2_ms']:8.2f}  {r['cstep_speedup_2']:15.2f}"
+                             f"  {r['cstep_bonds_speedup_2']:5.2f}  {r['cstep_contacts_speedup_2']:8.2f}"
+                             f"  {r['load_average']:4.1f}  OMP_WAIT_POLICY {r['omp_wait_policy']}")
     if any("lammps_step_ms" in r for r in rows):
         lines.append("")
         lines.append("particles  LAMMPS bpm/rotational step ms  M bond updates/s/core  LAMMPS / this (step time)")

@@ -387,3 +387,20 @@ def test_list_kernels_equal_python_reference():
     new_xi = np.full((len(new), 3), np.nan)
     carry_history(old, old_xi, new, new_xi)
     np.testing.assert_array_equal(new_xi, carry_history_reference(old, old_xi, new))
+
+
+def test_bench_contact_steps_rebuild_at_the_drifts_rate():
+    """bdcouple bench dem's steps with contacts: a rigid drift of skin / (2 (period + 1/2)) per step makes
+    the fastest particle (the drift plus mm/s of random velocity, 1e-12 m per step) cross skin / 2 at
+    the 101st step after each build, so 500 steps rebuild 4 times; the rebuilds are part of the
+    contact pass, which is part of the step, so their share of the step is below that of the pass."""
+    from dem_solver.bench import _contact_steps, _cylinder_packing
+    from dem_solver.state import BondSet, ParticleState
+
+    pk = _cylinder_packing(300)
+    st = ParticleState.from_spheres(pk.positions, pk.radii, 2200.0 / 0.63)
+    b = BondSet.from_positions(pk.positions, pk.radii, pk.bond_pairs, 232.5e9, 0.6994, 0.3)
+    r = _contact_steps(st, b, steps=5, period=100)
+    assert r["cstep_steps"] == 500 and r["cstep_rebuilds"] == 4
+    assert 0.0 < r["cstep_rebuild_share_step"] < r["cstep_rebuild_share_contacts"] < 1.0
+    assert r["cstep_pairs"] > 0
