@@ -435,7 +435,7 @@ def _cmd_verify(a) -> int:
 
 def _cmd_bench(a) -> int:
     if a.what == "transport" and a.tls:
-        from common.transport.bench_tls import bench_tls, format_tls_table
+        from common.cli.bench_tls import bench_tls, format_tls_table
 
         result = bench_tls(a.scene, a.repeats)
         print(json.dumps(result, indent=2) if a.json else format_tls_table(result))
