@@ -394,20 +394,16 @@ def test_a_deeply_nested_message_is_refused_without_recursion():
             P.validate(msg, "dem")
 
 
-@pytest.mark.xfail(strict=True, raises=KeyError,
-                   reason="found by bdcouple verify fuzz (override, seed 0): load.kind = 'auto' is kept as None "
-                          "by build_scene's auto handling, then _LOAD_MAGNITUDE_DIM[None] raises KeyError "
-                          "(a traceback from bdcouple run/check); strict: once fixed, drop this mark")
 def test_load_kind_auto_is_a_scene_error():
+    """Found by ``bdcouple verify fuzz`` (override, seed 0): load.kind = "auto" was kept as None and
+    raised KeyError; a choice field refuses "auto" like any other value."""
     with pytest.raises(SceneError):
         S.load_scene("chain1d-reflection", ["load.kind=auto"])
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError,
-                   reason="found by bdcouple verify fuzz (scene-text, seed 0): a unit with a huge power "
-                          "('72.5 GPa2200', GPa to the 2200th) overflows in units._unit_factor (f**power) instead "
-                          "of a UnitError; strict: once fixed, drop this mark")
 def test_a_unit_power_that_overflows_is_a_scene_error():
+    """Found by ``bdcouple verify fuzz`` (scene text, seed 0): "72.5 GPa2200" overflowed in the unit
+    parser; a unit power beyond MAX_UNIT_POWER is not a unit."""
     with pytest.raises(SceneError):
         S.load_scene("chain1d-step", ['material.E="72.5 GPa2200"'])
 

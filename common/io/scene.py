@@ -295,8 +295,8 @@ def build_scene(raw: dict, text: str = "") -> Scene:
                 errs.append(SceneError(f"{section}.{key}", value, "unknown key; known: " + ", ".join(keys)))
                 continue
             v = errs.run(_convert, section, key, value)
-            if v is not None or value == "auto":
-                out[key] = v
+            if v is not None or (value == "auto" and _SCHEMA[section][key][0].endswith("|auto")):
+                out[key] = v  # None: "auto" where the field takes it (a refused "auto" keeps the default)
         conv[section] = out
 
     # load magnitude: its dimension depends on the load kind

@@ -65,12 +65,18 @@ _SUPERSCRIPTS = str.maketrans("⁰¹²³⁴⁵⁶⁷⁸⁹⁻⁺", "0123456789-+
 _FACTOR = re.compile(r"^([A-Za-z\u00b5\u03bc]+|1)(?:\^?([-+]?\d+))?$")
 
 
+#: the largest power of one unit factor (m^3, s^-2, kg m^-3 ...: no quantity of a scene needs more)
+MAX_UNIT_POWER = 6
+
+
 def _unit_factor(token: str) -> tuple[float, tuple[int, int, int]] | None:
     """One factor such as ``kg``, ``m^-3``, ``cm3``, ``µs``: (SI factor, (kg, m, s) exponents), or None."""
     m = _FACTOR.match(token)
     if not m:
         return None
     name, power = m.group(1), int(m.group(2) or 1)
+    if abs(power) > MAX_UNIT_POWER:  # "GPa2200": no quantity has it (and f**power overflows)
+        return None
     if name in _PLAIN_UNITS:
         f, e = _PLAIN_UNITS[name]
     else:
