@@ -82,3 +82,9 @@ def test_dem_ranks_flag_is_the_scene_field():
     assert load_scene(a.scene, participant_overrides(a)).dem.ranks == 2
     b = build_parser().parse_args(["cnem", "--scene", "validation-tension", "--run-id", "r", "--out", "o"])
     assert participant_overrides(b) == [] and not hasattr(b, "ranks")
+
+
+def test_a_process_with_an_impossible_out_folder():
+    """``bdcouple dem --out`` onto a path that cannot be created: exit 2 naming it, no traceback."""
+    p = _cli("dem", "--scene", "chain1d-step", "--run-id", "r", "--out", "/proc/bdcouple-nope/run")
+    assert p.returncode == 2 and "cannot create the run folder" in p.stderr and "Traceback" not in p.stderr, p.stderr

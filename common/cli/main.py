@@ -321,7 +321,12 @@ def _cmd_participant(a) -> int:
         a.command, a.mode or t.mode, t.handshake_timeout, tls=a.tls if a.tls is not None else t.tls,
         tls_mutual=a.tls_mutual if a.tls_mutual is not None else t.tls_mutual,
         password_file=a.password_file if a.password_file is not None else t.password_file))
-    a.out.mkdir(parents=True, exist_ok=True)
+    try:
+        a.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # an unwritable or impossible --out: a usage error before anything starts
+        from common.errors import UsageError
+
+        raise UsageError(f"cannot create the run folder --out {a.out}: {exc.strerror or exc}") from None
     entry = participant_entry(a.command)
     entry(ParticipantArgs(scene, a.run_id, a.out, a.listen, a.connect, resume_step=a.resume_step))
     return 0
