@@ -174,6 +174,39 @@ def bond_forces_failure(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, wei
 
 
 @numba.njit(**_JIT)
+def bond_forces_normal(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, b0, b1, alive, A, I, J, r_b,
+                       strength, crit, f_out, t_out, broken, n_broken, released):
+    """:func:`bond_forces_failure` for the ``normal`` stress without energies (a step that records none):
+    the same arithmetic and decisions, without the loop's mode and energy branches."""
+    lo = numba.uint64(b0)
+    for k in range(b1 - b0):
+        b = lo + numba.uint64(k)
+        if alive[b] == 0:
+            continue
+        i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi = _bond_kinematics(
+            b, x, q, pairs, d0_i, d0_j, m0_i, m0_j)
+        fa = EA[b] * (L - L0[b]) / L0[b]
+        kb = 2.0 * EI[b] / L
+        mix = 2.0 * t1x + t2x
+        miy = 2.0 * t1y + t2y
+        miz = 2.0 * t1z + t2z
+        mjx = t1x + 2.0 * t2x
+        mjy = t1y + 2.0 * t2y
+        mjz = t1z + 2.0 * t2z
+        if _normal_may_exceed(fa, kb, max(mix * mix + miy * miy + miz * miz, mjx * mjx + mjy * mjy + mjz * mjz),
+                              crit[b, 0], crit[b, 1]):
+            if _section_stress(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, A, I, J, r_b,
+                               1) > strength[b]:
+                alive[b] = 0
+                released[0] += _energy(b, L, t1x, t1y, t1z, t2x, t2y, t2z, psi, L0, EA, EI, GJ, weight)
+                broken[n_broken[0]] = b
+                n_broken[0] += 1
+        i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz = _resultants_of(
+            i, j, L, ex, ey, ez, t1x, t1y, t1z, t2x, t2y, t2z, psi, fa, kb, EI[b], GJ[b], weight[b])
+        _add_bond(f_out, t_out, i, j, fx, fy, fz, tix, tiy, tiz, tjx, tjy, tjz)
+
+
+@numba.njit(**_JIT)
 def break_hydrostatic(x, q, pairs, L0, d0_i, d0_j, m0_i, m0_j, EA, EI, GJ, weight, alive, virial, volume, strength,
                       threshold, inc_ptr, inc_bond, broken, n_broken, released):
     """The ``hydrostatic`` criterion (André et al. 2013): a particle whose hydrostatic stress
@@ -342,6 +375,10 @@ class BreakableBondField(BondForceField):
     def _run(self, x, q, b0, b1, f_out, t_out, energy) -> None:
         fl = self.failure
         want = energy is not None
+        if fl.mode == "normal" and not want:
+            bond_forces_normal(x, q, *self._args, b0, b1, fl.alive, *self._sec, fl.strength, self._crit, f_out, t_out,
+                               fl.broken, fl._count, fl.released)
+            return
         bond_forces_failure(x, q, *self._args, b0, b1, fl.alive, *self._sec, fl.strength, self._crit,
                             STRESS_MODES[fl.mode], f_out, t_out, want, energy if want else self._dummy, fl.broken,
                             fl._count, fl.released, self._virial)

@@ -112,13 +112,20 @@ def test_kernel_stress_matches_the_reference(mode):
 
 
 def broken_set(b, n, x, q, strength, mode="normal", vol=None):
-    """The bonds one pass of the kernel breaks at x, q with per-bond strengths (a fresh field)."""
-    field = BreakableBondField(b, n, BondFailure(strength, mode, volume=vol))
-    f, t = np.zeros((n, 3)), np.zeros((n, 3))
-    field.begin_pass()
-    field.add_forces(x, q, range(0, b.m), f, t)
-    field.end_pass(x, q)
-    return set(field.failure.broken[:field.failure.count].tolist())
+    """The bonds one pass of the kernel breaks at x, q with per-bond strengths (a fresh field); the
+    pass that also writes the energies (another kernel for ``normal``) must break the same, in the
+    same order, with the same forces and released energy to the bit."""
+    runs = []
+    for energy in (None, np.empty(b.m)):
+        field = BreakableBondField(b, n, BondFailure(strength, mode, volume=vol))
+        f, t = np.zeros((n, 3)), np.zeros((n, 3))
+        field.begin_pass()
+        field.add_forces(x, q, range(0, b.m), f, t, energy=energy)
+        field.end_pass(x, q)
+        runs.append((field.failure.broken[:field.failure.count].copy(), f, t, field.failure.released_energy))
+    (b1, f1, t1, r1), (b2, f2, t2, r2) = runs
+    assert np.array_equal(b1, b2) and np.array_equal(f1, f2) and np.array_equal(t1, t2) and r1 == r2
+    return set(b1.tolist())
 
 
 @pytest.mark.parametrize("load", ["random", "stretch"])
