@@ -351,3 +351,15 @@ def test_resume_refuses_a_running_run_and_a_folder_without_run(tmp_path, caplog)
         ck.plan_resume(tmp_path, scene, "r")
     code, err = refused(["run", "--resume", str(tmp_path / "nothing")], caplog)
     assert code == 6 and "not a run folder" in err, err[-2000:]
+
+
+def test_a_checkpoint_that_cannot_be_written_is_an_output_error(tmp_path):
+    """A run folder that cannot take a checkpoint (here: its checkpoint folder's place is a file) stops
+    with the output error of exit 8 naming the path, not a bare OSError."""
+    from common.errors import BdcoupleError
+    from common.runtime.checkpoint import write_checkpoint
+
+    (tmp_path / "checkpoint").write_text("not a folder")
+    with pytest.raises(BdcoupleError) as info:
+        write_checkpoint(tmp_path, "dem", 10, {"x": np.zeros(3)}, {"run_id": "r"})
+    assert info.value.exit_code == 8 and "checkpoint" in str(info.value)

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import BdcoupleError, SceneError
+from common.io.results import output_error
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +147,10 @@ def write_checkpoint(run_dir, role: str, step: int, state: dict, meta: dict) -> 
     """Write one process's checkpoint atomically (temporary file, fsync, ``os.replace``) and drop its
     checkpoints older than the last :data:`KEEP`; returns the path."""
     path = checkpoint_path(run_dir, role, step)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise output_error(path.parent, "create the checkpoint folder", exc) from None
     arrays: dict = {}
     scalars: dict = {}
     _flatten(state, "", arrays, scalars)
@@ -159,6 +163,9 @@ def write_checkpoint(run_dir, role: str, step: int, state: dict, meta: dict) -> 
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+    except OSError as exc:  # a full or read-only disk: the run stops on its output (exit 8), not a traceback
+        tmp.unlink(missing_ok=True)
+        raise output_error(path, "write checkpoint", exc) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
