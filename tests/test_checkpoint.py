@@ -30,6 +30,7 @@ from common.io.results import read_results
 from common.io.scene import load_scene
 from common.numerics.timestep import choose_dt
 from common.runtime import checkpoint as ck
+from test_integration import processes_of
 
 BDCOUPLE = [str(Path(sys.executable).parent / "bdcouple")]
 if not Path(BDCOUPLE[0]).exists():  # running from a source checkout
@@ -204,21 +205,7 @@ def test_3d_dem_with_fracture_and_friction_restarts_bit_for_bit(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ over the processes
-def processes_of(run_dir: Path) -> dict[str, int]:
-    """pid of each bdcouple participant whose command line writes into run_dir."""
-    found = {}
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            argv = [a.decode(errors="replace") for a in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") if a]
-        except OSError:
-            continue
-        if "--out" in argv and argv[argv.index("--out") + 1] == str(run_dir):
-            for role in ROLES:
-                if role in argv:
-                    found[role] = int(pid)
-    return found
+# processes_of: tests/test_integration.py's (pid of each participant writing into a run folder)
 
 
 def run(args, timeout=300) -> subprocess.CompletedProcess:

@@ -24,6 +24,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from test_integration import processes_of
 
 pytestmark = pytest.mark.integration
 
@@ -36,22 +37,7 @@ LONG_RUN = ["chain1d-step", "--set", "time.duration=800us"]  # ~57 000 steps, ~2
 GONE_LIMIT = 30.0  # s: a deadlock guard for waits, not a speed bound (the figures are printed)
 
 
-def processes_of(run_dir: Path) -> dict[str, int]:
-    """pid of each bdcouple participant whose command line writes into run_dir."""
-    found = {}
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        argv = [a.decode(errors="replace") for a in argv if a]
-        if "--out" in argv and argv[argv.index("--out") + 1] == str(run_dir):
-            for role in ROLES:
-                if role in argv:
-                    found[role] = int(pid)
-    return found
+# processes_of: tests/test_integration.py's (pid of each participant writing into a run folder)
 
 
 def start_and_signal(run: Path, victim: str, sig: signal.Signals):
