@@ -163,6 +163,7 @@ def main(args: ParticipantArgs) -> None:
                 tr.publish(P.to_solver(role), P.stop("ok"))
             with GUARD.shield():
                 out.close({"status": "ok", "wall_time_s": time.perf_counter() - t_wall, "dropped_messages": tr.dropped,
+                           "signing_s": tr.signing_s,
                            **clock.attrs(n_steps - first + 1), **ckpt.attrs()})
             _linger_until_solvers_leave(tr, scene.transport.timeout)
         except BaseException as exc:

@@ -102,6 +102,11 @@ def test_packet_scene_end_to_end(tmp_path):
     for role in ("dem", "cnem"):  # the round trip is the exchange plus what the overlap hid
         frac = ts[role]["exchange_fraction"] + ts[role]["overlap_fraction"]
         assert ts[role]["round_trip_s"] == pytest.approx(frac * ts[role]["step_s"])
+    # signing with the run key: each process signs and checks at least its n steps' messages (> 0), inside
+    # the parts it is charged to (a share of the loop, below the exchange and publish parts it sits in)
+    for role in ("dem", "cnem", "interface"):
+        share = data[role]["attrs"]["signing_s"] / ts[role]["loop_s"]
+        assert ts[role]["signing_share"] == pytest.approx(share) and 0 < share < 1, (role, ts[role])
     plots = bdcouple("report", str(run))
     assert plots.returncode == 0 and len(list((run).rglob("*.png"))) >= 4
 

@@ -292,6 +292,10 @@ def _time_split_lines(ts: dict | None) -> list[str]:
         parts = ", ".join(f"{k[:-len('_fraction')]} {100 * v:.0f} %" for k, v in sorted(ts[role].items())
                           if k.endswith("_fraction"))
         lines.append(f"  time per step {role:9s}      {1e3 * ts[role]['step_s']:.3f} ms ({parts})")
+    signing = {r: ts[r]["signing_share"] for r in ("dem", "cnem", "interface") if "signing_share" in ts.get(r, {})}
+    if signing:
+        lines.append(f"  {'message signing (run key)':30s} "
+                     + ", ".join(f"{r} {100 * v:.2f} %" for r, v in signing.items()) + " of the step loop")
     if "coupling_overhead_fraction" in ts:
         slow = ts["slowest_solver"]
         lines.append(f"  {'interface + messaging':30s} {100 * ts['coupling_overhead_fraction']:.1f} % of the step "

@@ -190,7 +190,8 @@ def _time_split(run: dict) -> dict | None:
     min over the solvers of exchange / loop is the share of the coupled step
     still spent waiting for the interface and the messages (the project's 15 %
     budget; the round trip itself is longer where an overlap hides it), and
-    ``interface_solve_fraction`` the interface's solve time over its loop.
+    ``interface_solve_fraction`` the interface's solve time over its loop; ``signing_share`` per role:
+    the time spent signing and checking messages with the run key (within the parts) over the loop.
     None when no process file carries the attributes (older runs).
     """
     out: dict[str, Any] = {}
@@ -205,6 +206,9 @@ def _time_split(run: dict) -> dict | None:
                      **{f"{k}_fraction": v / loop for k, v in parts.items() if loop > 0}}
         if "exchange" in parts:  # publish -> correction in hand, hidden (overlap) or not
             out[role]["round_trip_s"] = (parts["exchange"] + parts.get("overlap", 0.0)) / int(steps)
+        signing = _finite_float(a.get("signing_s"))  # inside the parts above: a share, not a part
+        if signing is not None and loop > 0:
+            out[role]["signing_share"] = signing / loop
     if not out:
         return None
     solvers = [r for r in SOLVER_ROLES if r in out and "exchange_fraction" in out[r]]

@@ -283,7 +283,8 @@ def run_solver(engine: Engine | Callable[[], Engine], scene: Scene, run_id: str,
                 P.expect(tr.recv(P.to_solver(role)), ("stop",), "interface")
             with GUARD.shield():
                 recorder.close("ok", wall_time_s=time.perf_counter() - t_wall, build_s=build_s,
-                               dropped_messages=tr.dropped, **clock.attrs(n_steps - first + 1), **ckpt.attrs())
+                               dropped_messages=tr.dropped, signing_s=tr.signing_s,
+                               **clock.attrs(n_steps - first + 1), **ckpt.attrs())
         except BaseException as exc:
             with GUARD.shield(raise_after=False):  # a second signal must not cut this short
                 reason = f"{type(exc).__name__}: {exc}"

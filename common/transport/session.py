@@ -467,6 +467,7 @@ class Transport:
         self._last_seq: dict[tuple[bytes, str], int] = {}  # (sender nonce, topic) -> last sequence number accepted
         self._macs: dict[str, Any] = {}        # topic -> HMAC primed with the key and the key expression
         self.dropped = 0                       # received messages that failed authentication
+        self.signing_s = 0.0                   # s spent signing and checking messages (the run key's cost)
         self._token: Any = None
         self._live_sub: Any = None
         self._wake_all = False           # set by a death: wake every blocked recv()
@@ -703,12 +704,15 @@ class Transport:
 
     def _sign(self, topic: str, data: bytes) -> bytes:
         """The signed envelope of an encoded message: payload | sequence | nonce | HMAC-SHA256."""
+        t0 = time.perf_counter()
         self._seq += 1
         trailer = _SEQ.pack(self._seq) + self._nonce
         mac = self._mac(topic)
         mac.update(data)
         mac.update(trailer)
-        return b"".join((data, trailer, mac.digest()))
+        out = b"".join((data, trailer, mac.digest()))
+        self.signing_s += time.perf_counter() - t0
+        return out
 
     def _decode(self, data: bytes, topic: str) -> dict | None:
         """The message of a received payload; None for one that fails authentication (dropped and
@@ -717,11 +721,14 @@ class Transport:
         if self._key is not None:
             if len(data) <= _TRAILER:
                 return self._drop(topic, "too short to be signed")
+            t0 = time.perf_counter()
             body, trailer, tag = data[:-_TRAILER], data[-_TRAILER:-_TAG_BYTES], data[-_TAG_BYTES:]
             mac = self._mac(topic)
             mac.update(body)
             mac.update(trailer)
-            if not hmac.compare_digest(mac.digest(), tag):
+            ok = hmac.compare_digest(mac.digest(), tag)
+            self.signing_s += time.perf_counter() - t0
+            if not ok:
                 return self._drop(topic, "bad signature")
             seq, sender = _SEQ.unpack_from(trailer)[0], (trailer[_SEQ.size:], topic)
             if seq <= self._last_seq.get(sender, 0):
