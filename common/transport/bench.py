@@ -168,7 +168,7 @@ def bench_transport(sizes=(100, 1000, 10000), steps: int = 2000, warmup: int = 2
 
 
 def bench_auth(sizes=(100, 1000, 10000), repeats: int = 2000, blocks: int = 20) -> list[dict]:
-    """What signing costs a message: the sign + check of the run key (HMAC-SHA256) against the
+    """What signing costs a message: the sign + check of the run key (AES-GCM tag) against the
     encode + decode every message pays anyway, in-process, for a ``step`` of (nb, 3) float64 per
     nb in ``sizes``. Paired: blocks of ``repeats // blocks`` signed and unsigned round trips in
     turn on one keyed Transport, so the machine's load moves both alike. Returns one row per size

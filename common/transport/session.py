@@ -54,7 +54,6 @@ choices and the round trip end to end: docs/studies.md section 7.
 from __future__ import annotations
 
 import hashlib
-import hmac
 import json
 import logging
 import os
@@ -68,6 +67,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import zenoh
+from cryptography.exceptions import InvalidTag
+from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
 from common.errors import CodecError, ParticipantDied, TransportError, TransportTimeout
 from common.transport import codec
@@ -76,10 +77,13 @@ from common.transport.links import Links
 
 __all__ = ["Transport", "Router", "router_config", "free_tcp_port", "local_endpoint", "KEY_PREFIX", "wake_all"]
 
-# signed envelope: msgpack payload | sequence number (u64 LE) | sender nonce (8 bytes) | HMAC-SHA256 (32 bytes)
+# signed envelope: msgpack payload | sequence number (u64 LE) | sender nonce (8 bytes) | GMAC tag (16 bytes):
+# AES-256-GCM over nothing, its associated data the key expression, the payload and the trailer, its 12-byte
+# nonce the sender nonce and the sequence number's low 4 bytes (unique per sender for 2^32 messages)
 _SEQ = struct.Struct("<Q")
 _NONCE_BYTES = 8
-_TAG_BYTES = 32
+_TAG_BYTES = 16
+_MAX_SEQ = 2**32 - 1
 _TRAILER = _SEQ.size + _NONCE_BYTES + _TAG_BYTES
 _DROP_LOG_LIMIT = 5  # dropped messages logged one by one; the rest only counted
 
@@ -426,8 +430,8 @@ class Transport:
         ``subscribe`` lists topics subscribed before the liveliness token is
         declared (see the class docstring).  ``key`` (the run secret,
         :mod:`common.transport.auth`): every message published is signed
-        (HMAC-SHA256 over the key expression, the payload, a sequence number
-        and this session's nonce) and every one received that fails the check
+        (a GMAC tag, AES-256-GCM with a key derived from the secret, over the key expression, the
+        payload, a sequence number and this session's nonce) and every one received that fails the check
         (forged, altered, replayed, unsigned) is dropped and counted in
         :attr:`dropped`; all the run's participants must have it.  Raises TransportError if the
         names are not valid key chunks, no endpoint is given, or zenoh cannot
@@ -465,7 +469,8 @@ class Transport:
         self._seq = 0
         self._seq_lock = threading.Lock()      # a sequence number and its put, in that order on the wire
         self._last_seq: dict[tuple[bytes, str], int] = {}  # (sender nonce, topic) -> last sequence number accepted
-        self._macs: dict[str, Any] = {}        # topic -> HMAC primed with the key and the key expression
+        self._gcm = AESGCM(hashlib.sha256(b"bdcouple run key\0" + key).digest()) if key is not None else None
+        self._prefix: dict[str, bytes] = {}    # topic -> its key expression and a separator (bound into each tag)
         self.dropped = 0                       # received messages that failed authentication
         self.signing_s = 0.0                   # s spent signing and checking messages (the run key's cost)
         self._token: Any = None
@@ -695,22 +700,21 @@ class Transport:
         finally:
             self._deadlines.pop(topic, None)
 
-    def _mac(self, topic: str) -> Any:
-        """A fresh HMAC-SHA256 of the run key over the topic's key expression (the tag binds run and topic)."""
-        base = self._macs.get(topic)
-        if base is None:
-            base = self._macs[topic] = hmac.new(self._key, self.key(topic).encode() + b"\0", hashlib.sha256)
-        return base.copy()
+    def _topic_prefix(self, topic: str) -> bytes:
+        p = self._prefix.get(topic)
+        if p is None:
+            p = self._prefix[topic] = self.key(topic).encode() + b"\0"
+        return p
 
     def _sign(self, topic: str, data: bytes) -> bytes:
-        """The signed envelope of an encoded message: payload | sequence | nonce | HMAC-SHA256."""
+        """The signed envelope of an encoded message: payload | sequence | nonce | tag (the module's envelope)."""
         t0 = time.perf_counter()
         self._seq += 1
+        if self._seq > _MAX_SEQ:  # the tag's nonce would repeat: never within a run (4e9 messages)
+            raise TransportError("more than 2^32 messages signed by one process: the run key's nonces are spent")
         trailer = _SEQ.pack(self._seq) + self._nonce
-        mac = self._mac(topic)
-        mac.update(data)
-        mac.update(trailer)
-        out = b"".join((data, trailer, mac.digest()))
+        tag = self._gcm.encrypt(self._nonce + trailer[:4], b"", b"".join((self._topic_prefix(topic), data, trailer)))
+        out = b"".join((data, trailer, tag))
         self.signing_s += time.perf_counter() - t0
         return out
 
@@ -723,10 +727,12 @@ class Transport:
                 return self._drop(topic, "too short to be signed")
             t0 = time.perf_counter()
             body, trailer, tag = data[:-_TRAILER], data[-_TRAILER:-_TAG_BYTES], data[-_TAG_BYTES:]
-            mac = self._mac(topic)
-            mac.update(body)
-            mac.update(trailer)
-            ok = hmac.compare_digest(mac.digest(), tag)
+            try:
+                self._gcm.decrypt(trailer[_SEQ.size:] + trailer[:4], tag,
+                                  b"".join((self._topic_prefix(topic), body, trailer)))
+                ok = True
+            except InvalidTag:
+                ok = False
             self.signing_s += time.perf_counter() - t0
             if not ok:
                 return self._drop(topic, "bad signature")
