@@ -160,10 +160,9 @@ def start_run(hosts: Hosts, procs: Processes, topology: str, scene: Path, out: P
         procs.start(role, hosts.run_in(role, argv), out.parent / f"{run_id}-{role}.log", env=env)
 
 
-# the default run keeps to ~1 minute: chain1d-step both ways, the 3D beam and the cut link through the
-# router (the deployment's topology); the 3D beam peer to peer and the cut between peers are -m slow
-CASES = [("peer", "chain1d-step"), ("router", "chain1d-step"), ("router", "beam3d"),
-         pytest.param("peer", "beam3d", marks=pytest.mark.slow)]
+# every case runs by default (issue: (a), (b), (c) of chain1d-step and of a small coupled 3D beam in CI):
+# ~1.5 minutes on an idle 2-core machine
+CASES = [("peer", "chain1d-step"), ("router", "chain1d-step"), ("router", "beam3d"), ("peer", "beam3d")]
 
 
 @pytest.mark.parametrize("topology,scene", CASES)
@@ -187,7 +186,7 @@ def _logged_at(log: str, text: str) -> float | None:
     return None
 
 
-@pytest.mark.parametrize("topology", ["router", pytest.param("peer", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("topology", ["router", "peer"])
 def test_a_link_cut_mid_run_names_the_host_behind_it_and_leaves_no_process(hosts, procs, tmp_path, topology):
     scene = write_scene(tmp_path, "chain1d-step", "long.toml", {"time.duration": "400 us"})  # ~10x the step run
     out = tmp_path / "run"
@@ -244,7 +243,7 @@ except TransportError as exc:
 
 
 @pytest.mark.parametrize("topology,scene", [("peer", "chain1d-step"), ("router", "chain1d-step"),
-                                            pytest.param("router", "beam3d", marks=pytest.mark.slow)])
+                                            ("router", "beam3d")])
 def test_mutual_tls_across_hosts_equals_the_loopback_run_and_refuses_strangers(hosts, references, procs, tmp_path,
                                                                                topology, scene):
     """(c) every link TLS with mutual authentication (and through the router a password per process):
