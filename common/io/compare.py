@@ -41,8 +41,8 @@ def _checkpoints(run: dict, quantity: str) -> dict[str, tuple[float | None, np.n
     return out
 
 
-def _free_end(run: dict, scene) -> tuple[np.ndarray, np.ndarray, str] | None:
-    """(t, response, role) of a 3D beam's free end along the load, or None."""
+def free_end(run: dict, scene) -> tuple[np.ndarray, np.ndarray, str] | None:
+    """(t, response, role) of a 3D beam's free end along the load (the DEM's where there is one), or None."""
     from common.numerics.beam_theory import response_along_load
 
     if scene is None or scene.dim != 3 or scene.load.kind == "pulse":
@@ -66,7 +66,7 @@ def _load(run_dir: Path) -> dict[str, Any]:
     run = read_run(run_dir)
     scene = run_scene(run)
     s = summarize(run_dir)
-    fe = _free_end(run, scene)
+    fe = free_end(run, scene)
     roles = [r for r in _ROLES if role_data(run, r) is not None]
     return {"dir": run_dir, "label": run_label(run, run_dir), "summary": s, "scene": scene, "free_end": fe,
             "run": run, "quantity": checkpoint_quantities(run, roles)[0],

@@ -76,19 +76,14 @@ FINER_CNEM = {"validation-tension": ("2mm",)}
 
 # ----------------------------------------------------------------------------- shared helpers
 def free_end_history(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(t, y): the free-end response along the load of a 3D beam run (the DEM's when there is one)."""
-    from common.io.scene import loads_scene
-    from common.numerics.beam_theory import response_along_load
+    """(t, y): the free-end response along the load of a 3D beam run (:func:`common.io.compare.free_end`)."""
+    from common.io.compare import free_end
+    from common.io.report_data import run_scene
 
     run = read_run(run_dir)
-    scene = loads_scene(run["scene"])
-    for role in ("dem", "cnem"):
-        d = run.get(role)
-        if d is None or "time" not in d:
-            continue
-        y = response_along_load(scene.load.kind, d.get("free_end/displacement"), d.get("free_end/rotation"))
-        if y is not None:
-            return np.asarray(d["time"], dtype=float), np.asarray(y, dtype=float)
+    fe = free_end(run, run_scene(run))
+    if fe is not None:
+        return fe[0], fe[1]
     raise BdcoupleError(f"{run_dir}: no free-end history")
 
 
