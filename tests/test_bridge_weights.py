@@ -23,7 +23,8 @@ def test_side_weight_is_each_models_law():
     d = side_weight("dem", x, zone, "cubic", 0.05)
     np.testing.assert_array_equal(a, continuum_weight(np.minimum(s, 1.0), "cubic", 0.05))
     np.testing.assert_array_equal(d, 1.0 - continuum_weight(np.maximum(s, 0.0), "cubic", 0.05))
-    # inside the zone the two add up to one (a partition of unity); outside, each is its side's 1 or clipped value
+    # inside the zone the two add up to one (a partition of unity; 1e-15: the round-off of 1 - a); outside,
+    # each is its side's 1 or clipped value
     inside = (x >= 0.08) & (x <= 0.09)
     np.testing.assert_allclose(a[inside] + d[inside], 1.0, rtol=0, atol=1e-15)
     assert a[0] == 1.0 and d[-1] == 1.0 and a[-1] == 0.05 and d[0] == pytest.approx(0.05, rel=1e-14)  # 1 - 0.95

@@ -36,7 +36,7 @@ def test_transverse_is_the_weighted_mean_and_axial_loads_add_nothing():
     u, v = rng.normal(size=x.shape), rng.normal(size=x.shape)
     w = rng.uniform(0.5, 2.0, size=len(x))
     out = load_checkpoints("transverse", x, u, v, slabs, w)
-    for i, s in enumerate(slabs):
+    for i, s in enumerate(slabs):  # 1e-13: np.average against a dot product, 20 terms of round-off apart
         assert out["checkpoints/transverse_velocity"][i] == pytest.approx(np.dot(w[s], v[s, 1]) / w[s].sum(), rel=1e-13)
         assert out["checkpoints/transverse_displacement"][i] == pytest.approx(
             np.dot(w[s], u[s, 1]) / w[s].sum(), rel=1e-13)
