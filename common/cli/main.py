@@ -321,10 +321,8 @@ def _cmd_participant(a) -> int:
 
     scene = load_scene(a.scene, participant_overrides(a))
     t = scene.transport
-    links.configure(links.from_options(
-        a.command, a.mode or t.mode, t.handshake_timeout, tls=a.tls if a.tls is not None else t.tls,
-        tls_mutual=a.tls_mutual if a.tls_mutual is not None else t.tls_mutual,
-        password_file=a.password_file if a.password_file is not None else t.password_file))
+    opts = links.resolve_options(t, a.mode, a.tls, a.tls_mutual, a.password_file)
+    links.configure(links.from_options(a.command, connect_timeout=t.handshake_timeout, **opts))
     try:
         a.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:  # an unwritable or impossible --out: a usage error before anything starts
@@ -332,7 +330,7 @@ def _cmd_participant(a) -> int:
 
         raise UsageError(f"cannot create the run folder --out {a.out}: {exc.strerror or exc}") from None
     entry = participant_entry(a.command)
-    entry(ParticipantArgs(scene, a.run_id, a.out, a.listen, a.connect, resume_step=a.resume_step))
+    entry(ParticipantArgs(scene, a.run_id, a.out, a.listen, a.connect, resume_step=a.resume_step, transport=opts))
     return 0
 
 

@@ -349,7 +349,11 @@ class HandshakeWait:
 class ParticipantArgs:
     """What the CLI hands a participant entry point: the resolved scene and where to talk and write."""
 
-    def __init__(self, scene: Scene, run_id: str, out_dir: Path, listen=(), connect=(), resume_step: int | None = None):
+    def __init__(self, scene: Scene, run_id: str, out_dir: Path, listen=(), connect=(), resume_step: int | None = None,
+                 transport: dict | None = None):
         self.scene, self.run_id, self.out_dir = scene, run_id, Path(out_dir)
         self.listen, self.connect = list(listen), list(connect)
         self.resume_step = resume_step  # restart from the checkpoints of this step (bdcouple run --resume)
+        # the transport options the process's links were made from (common.transport.links.resolve_options),
+        # for the processes it starts in its place (the LAMMPS engine's MPI ranks); None: the scene's
+        self.transport = None if transport is None else dict(transport)

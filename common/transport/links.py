@@ -27,7 +27,8 @@ from pathlib import Path
 
 from common.errors import TransportError
 
-__all__ = ["Links", "MODES", "current", "configure", "from_options", "certificate_files", "read_secret"]
+__all__ = ["Links", "MODES", "current", "configure", "from_options", "resolve_options", "certificate_files",
+           "read_secret"]
 
 #: the topologies a participant's session may take
 MODES = ("peer", "client")
@@ -101,6 +102,16 @@ def read_secret(path: str | os.PathLike) -> str:
     if not secret:
         raise TransportError(f"the password file {path} is empty")
     return secret
+
+
+def resolve_options(transport, mode: str | None = None, tls: str | None = None, tls_mutual: bool | None = None,
+                    password_file: str | None = None) -> dict:
+    """A participant's transport options, each command-line value (None: not given) over the scene's
+    ``transport`` section: the keywords of :func:`from_options` besides the role and timeout, and what a
+    process hands on to the processes it starts for its role (the LAMMPS engine's MPI ranks)."""
+    return {"mode": mode or transport.mode, "tls": str(tls if tls is not None else transport.tls),
+            "tls_mutual": bool(tls_mutual if tls_mutual is not None else transport.tls_mutual),
+            "password_file": str(password_file if password_file is not None else transport.password_file)}
 
 
 def from_options(role: str, mode: str, connect_timeout: float, tls: str = "", tls_mutual: bool = False,
