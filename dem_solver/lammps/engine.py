@@ -26,6 +26,14 @@ crack in a bridging zone checked as the built-in engine does. ``dem.contacts = "
 ``pair_style granular`` (hertz/material, no damping, no friction) with the built-in contacts' skin; the
 contact energy and count of the samples are the built-in law's at LAMMPS's state. Not mapped (refused):
 the ``hydrostatic`` criterion (a particle's stress, not a bond's) and Mindlin friction.
+
+Checkpoint / restart (:class:`common.engine.Restartable`): LAMMPS's per-atom state by atom id, the forces
+and torques of the next half-kick included, and with bond failure the atoms' bond lists in LAMMPS's order
+with bpm/rotational's per-slot reference (its fix bond/history array); the reference itself is stored once
+by LAMMPS at the set-up run from the data file's positions, which the resumed engine writes identically.
+A resumed elastic run is the uninterrupted one bit for bit; with breaks (or contacts) LAMMPS's lists are
+rebuilt at the restored state and the forces summed in another order, a round-off (:meth:`LammpsBeam.load_state`,
+docs/validation.md).
 """
 from __future__ import annotations
 
@@ -36,7 +44,7 @@ import time
 
 import numpy as np
 
-from common.errors import SceneError
+from common.errors import SceneError, SolverError
 from dem_solver.beam3d import Beam3D, build_beam
 from dem_solver.lammps import load_lammps
 from dem_solver.lammps.fracture import EnergyOfBonds, LammpsBreaks, book
@@ -44,6 +52,11 @@ from dem_solver.lammps.model import CLAMPED, FREE, LocalRows, bond_coefficients,
     check_bond_frames, script, write_data
 
 log = logging.getLogger(__name__)
+
+#: the per-atom arrays a checkpoint holds (by atom id), and with bond failure the bond lists and their history
+_STATE = ("x", "v", "quat", "omega", "f", "torque")
+_HISTORY = "d2_HISTORY_BPM_ROTATIONAL"  # bpm/rotational's fix bond/history: r0, the reference chord (4 per slot)
+_TOPOLOGY = ("num_bond", "bond_type", "bond_atom", _HISTORY)
 
 
 class LammpsBeam:
@@ -296,6 +309,120 @@ class LammpsBeam:
         on = np.flatnonzero(k >= 0)  # this rank's bridge particles
         r.array("v")[k[on]] += 0.5 * self.dt * g[on]
         r.array("f")[k[on]] += r.array("rmass")[k[on], None] * g[on]
+
+    # ------------------------------------------------------------------ restart
+    def save_state(self) -> dict:
+        """Everything the next steps depend on (checkpoint / restart, :class:`common.engine.Restartable`), at
+        the end of a step, gathered to rank 0 by atom id: LAMMPS's positions, velocities, orientations
+        (``quat``), spins (``omega``), and its forces and torques at x_n (the end loads and couples at t_n and
+        the kept coupling acceleration m g included: the next first half-kick's); with bond failure also each
+        atom's bond list as LAMMPS holds it (``num_bond``, ``bond_type``, ``bond_atom``, in its order, which the
+        breaks have shuffled) and bpm/rotational's per-bond reference (its fix bond/history: r0 and the
+        reference chord, stored per atom and bond slot); t (s), the step, the external work (J); the bonds
+        LAMMPS broke as this engine tracks them; the built-in beam's own record (the failure history, the
+        contacts' list the samples' contact energy comes from, a crack in a zone)."""
+        return self._order("save")
+
+    def _do_save(self, _=None) -> dict | None:
+        names = _STATE + (_TOPOLOGY if self._breaks is not None else ())
+        atoms = self._gather_atoms(names)
+        if self.rank != 0:
+            return None
+        out = {"t": float(self.t), "step": int(self.step), "external_work": float(self.external_work),
+               "ranks": int(self.size), "lammps": atoms, "beam": self.beam.save_state()}
+        if self._breaks is not None:
+            out["breaks"] = {"alive": self._breaks.alive.astype(np.uint8), "expected": self._breaks.expected.copy()}
+        return out
+
+    def load_state(self, state: dict) -> None:
+        """Put back a :meth:`save_state` after ``start`` (which built LAMMPS from the scene as the run that saved
+        it did: the same data file, so the same bond references at the set-up positions), on as many ranks or
+        another number. The arrays are written by atom id; the atoms are then sent to the ranks their
+        positions belong to (``displace_atoms ... move 0 0 0``: irregular migration), a ``run 0`` rebuilds the
+        neighbour and bond lists (and bpm/rotational's bond references from the restored per-slot history)
+        at the restored state, and the forces and torques it computed are replaced by the saved ones (they
+        carry the loads and the kept m g)."""
+        self._order("load", state)
+
+    def _do_load(self, state: dict) -> None:
+        if self.lmp is None:
+            raise SolverError("dem lammps: load_state after start (the LAMMPS model is built there)")
+        arrays = state["lammps"]
+        n = self.beam.state.n
+        if (self._breaks is None) != ("breaks" not in state) or any(np.shape(arrays[k])[:1] != (n,) for k in _STATE):
+            raise ValueError(f"dem lammps: the state is not of this model ({n} atoms"
+                             f"{', bond failure' if self._breaks is not None else ''})")
+        self.t, self.step, self.external_work = float(state["t"]), int(state["step"]), float(state["external_work"])
+        self._factor = self._load_factor(self.t)  # what the callback applies at t_n (the set-up run below)
+        r = self.rows
+        atoms = r.atoms
+        for name in ("x", "v", "quat", "omega"):
+            r.array(name)[:] = arrays[name][atoms]
+        if self._breaks is not None:
+            for name in _TOPOLOGY:
+                if np.shape(arrays[name]) != (n,) + self._local(name).shape[1:]:
+                    raise ValueError(f"dem lammps: state {name} has shape {np.shape(arrays[name])}")
+                self._local(name)[:] = arrays[name][atoms]
+            # the pairs a bond excludes from the contacts: the bonds left (fix update/special/bonds keeps the
+            # special lists so, applying each break at the next re-neighbouring; its pending ones are applied here)
+            nb = arrays["num_bond"][atoms]
+            self._local("nspecial")[:] = nb[:, None]
+            special = self._local("special")
+            partners = arrays["bond_atom"][atoms]
+            for k in range(special.shape[0]):
+                special[k, :nb[k]] = partners[k, :nb[k]]
+            self._breaks.alive[:] = np.asarray(state["breaks"]["alive"], bool)
+            self._breaks.expected[:] = state["breaks"]["expected"]
+        self.lmp.command("displace_atoms all move 0 0 0 units box")  # every atom to the rank its position is in
+        self.lmp.command(f"reset_timestep {self.step}")
+        self.lmp.command("run 0 post no")  # the lists at the restored state; forces replaced just below
+        r.refresh()
+        atoms = r.atoms
+        for name in ("f", "torque"):
+            r.array(name)[:] = arrays[name][atoms]
+        if self._breaks is not None:  # no bond breaks at a state the saving run had already evaluated
+            new = self._breaks.local_new(self.lmp, r)
+            if self.size > 1:
+                new = np.unique(np.concatenate(self.comm.allgather(new)))
+            if new.size:
+                raise SolverError(f"dem lammps: {new.size} bond(s) broke again at the restored state (bond "
+                                  f"{int(new[0])}): the checkpoint is not this model's")
+        if self.rank == 0:
+            self.beam.load_state(state["beam"])
+        self._pulled = -1
+
+    def _local(self, name: str) -> np.ndarray:
+        """This rank's rows of a per-atom array, the bond and special lists included (a view into LAMMPS)."""
+        nlocal = self.rows.nlocal
+        if name == "num_bond":
+            return self.lmp.numpy.extract_atom(name, nelem=nlocal, dim=1)
+        if name in ("bond_type", "bond_atom"):
+            return self.lmp.numpy.extract_atom(name, nelem=nlocal, dim=int(self.lmp.extract_setting("bond_per_atom")))
+        if name == "nspecial":
+            return self.lmp.numpy.extract_atom(name, nelem=nlocal, dim=3)
+        if name == "special":
+            return self.lmp.numpy.extract_atom(name, nelem=nlocal, dim=int(self.lmp.extract_setting("maxspecial")))
+        return self.rows.array(name)
+
+    def _gather_atoms(self, names) -> dict | None:
+        """Per-atom arrays (:meth:`_local`) of every atom by built-in index, on rank 0 (None on the others)."""
+        mine = (self.rows.atoms.copy(), [np.array(self._local(name)) for name in names])
+        parts = [mine] if self.size == 1 else self.comm.gather(mine, root=0)
+        if self.rank != 0:
+            return None
+        n = self.beam.state.n
+        out = {}
+        for k, name in enumerate(names):
+            first = parts[0][1][k]
+            a = np.zeros((n,) + first.shape[1:], first.dtype)
+            seen = np.zeros(n, bool)
+            for atoms, values in parts:
+                a[atoms] = values[k]
+                seen[atoms] = True
+            if not seen.all():
+                raise SolverError(f"dem lammps: {int((~seen).sum())} atom(s) on no rank")
+            out[name] = a
+        return out
 
     # ------------------------------------------------------------------ results
     def _pull(self) -> None:

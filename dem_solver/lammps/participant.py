@@ -22,7 +22,8 @@ def main(args: ParticipantArgs) -> None:
         return built[-1]
 
     try:
-        run_solver(build, args.scene, args.run_id, args.out_dir, listen=args.listen, connect=args.connect, role="dem")
+        run_solver(build, args.scene, args.run_id, args.out_dir, listen=args.listen, connect=args.connect, role="dem",
+                   resume_step=args.resume_step)
     finally:
         for engine in built:
             engine.close()
