@@ -13,8 +13,8 @@ from common.numerics.model1d import Model1D, build_model1d
 
 
 def build_bar(scene: Scene) -> Model1D:
-    """The CNEM bar over the scene's CNEM extent."""
-    x0, x1 = scene.cnem_extent
-    n_cells = max(1, round((x1 - x0) / scene.cnem.h))
-    return build_model1d(scene, "cnem", (x0, x1), n_cells, lumped_end_masses=True,
+    """The CNEM bar over the scene's CNEM extent (both parts of CNEM | DEM | CNEM, no spring between them)."""
+    parts = scene.cnem_extents
+    n_cells = [max(1, round((x1 - x0) / scene.cnem.h)) for x0, x1 in parts]
+    return build_model1d(scene, "cnem", parts, n_cells, lumped_end_masses=True,
                          force_weighting=scene.coupling.force_weighting)

@@ -69,8 +69,8 @@ from common.numerics.model1d import default_checkpoints
 from common.numerics.sampling import energy_sample, load_checkpoints
 from common.numerics.scni import NodalIntegration, cell_stiffness, lame, lumped_mass, scni, stiffness
 from common.numerics.spmv import SymmetricBlockMatrix
-from common.numerics.weights import side_weight
-from cnem_solver.nodes import NodeSet, NotchedBox, cylinder_nodes, notched_box_nodes
+from common.numerics.weights import zones_weight
+from cnem_solver.nodes import HullUnion, NodeSet, NotchedBox, cylinder_nodes, join_node_sets, notched_box_nodes
 
 log = logging.getLogger(__name__)
 
@@ -459,8 +459,9 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
         raise SolverError(f"mass must be one of {MASSES}, got {mass!r}")
     t0 = _time.perf_counter()
     g, mat, h = scene.geometry, scene.material, scene.cnem.h
-    x_lo, x_hi = scene.cnem_extent
-    L = x_hi - x_lo
+    parts = scene.cnem_extents
+    x_lo, x_hi = parts[0][0], parts[-1][1]
+    L = sum(p1 - p0 for p0, p1 in parts)  # the CNEM's length (both parts of CNEM | DEM | CNEM)
     notched = g.kind == "notched-box"
     if notched:
         if scene.model != "cnem":
@@ -468,6 +469,11 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
         box = notched_box(scene)
         nodes = notched_box_nodes(box, h, seed=seed)
         tri, _ = carve(nodes.x, box)
+    elif len(parts) > 1:  # CNEM | DEM | CNEM: each part its cylinder, the gap carved out of their Delaunay
+        sets = [cylinder_nodes(p1 - p0, g.diameter, h, x0=p0, seed=seed + k, surface=surface)
+                for k, (p0, p1) in enumerate(parts)]
+        nodes = join_node_sets(sets)
+        tri, _ = carve(nodes.x, HullUnion([s_.x for s_ in sets]))
     else:
         nodes = cylinder_nodes(L, g.diameter, h, x0=x_lo, seed=seed, surface=surface)
         tri = Triangulation(nodes.x)
@@ -551,15 +557,19 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
 
 
 def _bridge_weights(scene: Scene, x: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Continuum weight alpha(s) at the nodes (n,), s = (x - b0) / L_B clipped above at 1 (the CNEM
-    ends at b1), the bridge nodes (x >= b0 - 1.5 h: the natural neighbours of the zone, whose
-    support meets it) and the in-zone flags."""
-    b0, b1 = scene.bridge
-    cp = scene.coupling
-    alpha = side_weight("cnem", x[:, 0], (b0, b1), cp.weight, cp.eps, cp.alpha)
-    bridge = np.flatnonzero(x[:, 0] >= b0 - 1.5 * h).astype(np.int64)
-    in_zone = (x[:, 0] >= b0) & (x[:, 0] <= b1 + 1e-9 * scene.geometry.length)
-    return alpha, bridge, in_zone
+    """Continuum weight alpha(s) at the nodes (n,) over every zone (s from the zone's continuum edge,
+    clipped above at 1: the CNEM part ends at the zone's DEM edge), the bridge nodes (within 1.5 h of
+    a zone on its continuum side: the natural neighbours of the zone, whose support meets it) and the
+    in-zone flags."""
+    cp, tol = scene.coupling, 1e-9 * scene.geometry.length
+    alpha = zones_weight("cnem", x[:, 0], scene.zones, cp.weight, cp.eps, cp.alpha)
+    bridge = np.zeros(len(x), bool)
+    in_zone = np.zeros(len(x), bool)
+    for z in scene.zones:  # the support reaches 1.5 h beyond the zone's continuum edge
+        lo, hi = (z.b0 - 1.5 * h, z.b1 + tol) if z.dem_side > 0 else (z.b0 - tol, z.b1 + 1.5 * h)
+        bridge |= (x[:, 0] >= lo) & (x[:, 0] <= hi)
+        in_zone |= (x[:, 0] >= z.b0 - (tol if z.dem_side < 0 else 0.0)) & (x[:, 0] <= z.b1 + (tol if z.dem_side > 0 else 0.0))
+    return alpha, np.flatnonzero(bridge).astype(np.int64), in_zone
 
 
 def weighted_stiffness(ni: NodalIntegration, E: float, nu: float, alpha: np.ndarray, *,

@@ -339,3 +339,39 @@ def notched_box_nodes(domain: NotchedBox, h: float, *, seed: int = 0, jitter: fl
     log.debug("notched box nodes: %d (grid %d x %d x %d less the slot)", len(g), len(xa), len(ya), len(za))
     return NodeSet(x=g, lateral=on_any & ~left & ~right, left=left, right=right, h=float(h),
                    spacing_x=float(d.length / max(1, round(d.length / h))))
+
+
+class HullUnion:
+    """The union of disjoint convex parts, each the convex hull of its own node set (the CNEM parts of
+    CNEM | DEM | CNEM): the domain protocol of :func:`common.numerics.nn3d.carve`, so that the Delaunay
+    tetrahedralisation of all the nodes, which also fills the gap between the parts, is carved back to
+    the parts and no natural neighbour reaches across the gap (the visibility criterion)."""
+
+    def __init__(self, clouds):
+        hulls = [ConvexHull(np.asarray(c, dtype=float)) for c in clouds]
+        self._eq = [h.equations for h in hulls]  # rows (n, offset): n . p + offset <= 0 inside
+        self.volume = float(sum(h.volume for h in hulls))
+        self.area = float(sum(h.area for h in hulls))
+
+    def _dist(self, p: np.ndarray) -> np.ndarray:
+        """(parts, m) the largest facet distance of each point from each part (<= 0 inside), m."""
+        p = np.asarray(p, dtype=float)
+        return np.stack([(p @ eq[:, :3].T + eq[:, 3]).max(axis=1) for eq in self._eq])
+
+    def contains(self, p: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        return (self._dist(p) <= tol).any(axis=0)
+
+    def on_boundary(self, p: np.ndarray, tol: float) -> np.ndarray:
+        return (np.abs(self._dist(p)) <= tol).any(axis=0)
+
+
+def join_node_sets(sets) -> NodeSet:
+    """Several cylinders' node sets along x as one: ``left`` the first one's start face, ``right`` the last
+    one's end face (the faces at the gaps are neither), the layer spacing the finest of them."""
+    x = np.concatenate([s.x for s in sets])
+    inner = [np.zeros(s.n, bool) for s in sets]
+    left = np.concatenate([sets[0].left] + inner[1:])
+    right = np.concatenate(inner[:-1] + [sets[-1].right])
+    lateral = np.concatenate([s.lateral for s in sets])
+    return NodeSet(x=x, lateral=lateral, left=left, right=right, h=sets[0].h,
+                   spacing_x=min(s.spacing_x for s in sets), radial_scale=sets[0].radial_scale)

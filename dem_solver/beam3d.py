@@ -37,6 +37,7 @@ from common.numerics.loads import end_load_shares, load_factor, share_kind
 from common.numerics.model1d import default_checkpoints
 from common.numerics.sampling import energy_sample, load_checkpoints, section_rotation
 from common.numerics.spall import free_face
+from common.numerics.weights import nearest_zone
 from dem_solver import integrator as vv
 from dem_solver.bonds import as_range, bonds_touching
 from dem_solver.contacts import ContactField, ContactMaterial
@@ -280,12 +281,14 @@ class Beam3D:
             return
         p = self.bonds.pairs[hit]
         xm = 0.5 * (self.x0[p[:, 0], 0] + self.x0[p[:, 1], 0])
+        zones = self.scene.zones
+        z = zones[int(nearest_zone(np.array([xm.mean()]), zones)[0])]
+        x_crack = float(xm.max() if z.dem_side > 0 else xm.min())  # the deepest towards the continuum
         first = self.crack_in_zone is None
         if first:
-            self.crack_in_zone = {"time": self.t, "x": float(xm.max()), "bonds": 0}
+            self.crack_in_zone = {"time": self.t, "x": x_crack, "bonds": 0}
         self.crack_in_zone["bonds"] += int(hit.size)
-        msg = crack_in_zone_message(self.scene, self.t, float(xm.max()), int(hit.size),
-                                    float(self.w_bond[hit].min()))
+        msg = crack_in_zone_message(self.scene, self.t, x_crack, int(hit.size), float(self.w_bond[hit].min()), z)
         if self.scene.coupling.on_crack_in_zone == "stop":
             raise SolverError(msg)
         if first:
@@ -412,9 +415,10 @@ class Beam3D:
             cuts = x_f - normal * d * np.arange(1, nb + 1)
             slab = np.minimum(np.floor(normal * (x_f - xs) / d).astype(np.int64), nb - 1)
             keep = nb
-            if self.coupled:
-                b1 = self.scene.bridge[1]
-                keep = int(np.sum(normal * (cuts - b1) >= 0.0))
+            if self.coupled:  # the cuts between the free face and the zone nearest to it
+                zs = self.scene.zones
+                edge = max(z.b1 for z in zs) if normal > 0 else min(z.b0 for z in zs)
+                keep = int(np.sum(normal * (cuts - edge) >= 0.0))
             self._cuts = (cuts, slab, keep)
         return self._cuts
 
@@ -619,15 +623,28 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
 CRACK_ZONE_CLEARANCE = 2.0
 
 
-def crack_in_zone_message(scene: Scene, t: float, x_crack: float, n_bonds: int, weight: float) -> str:
-    """What a crack in the bridging zone tells the user: when, where, and the ``regions.dem_start`` that puts
-    the zone ``CRACK_ZONE_CLEARANCE`` diameters before it (the DEM region grown towards x = 0)."""
-    b0, b1 = scene.bridge
-    move = b1 - x_crack + CRACK_ZONE_CLEARANCE * 2.0 * scene.dem.mean_radius
-    start = b0 - move
-    fix = (f"move the zone at least {move * 1e3:.3g} mm towards x = 0 (regions.dem_start <= {start * 1e3:.4g} mm, "
-           f"now {b0 * 1e3:.4g} mm)")
-    if start - scene.regions.dem_lead < 2.0 * scene.cnem.h:
+def crack_in_zone_message(scene: Scene, t: float, x_crack: float, n_bonds: int, weight: float, zone=None) -> str:
+    """What a crack in a bridging zone tells the user: when, where, and the ``regions.dem_start`` (a zone at the
+    DEM region's start, the region grown towards x = 0) or ``regions.dem_end`` (at its end, grown towards
+    x = length) that puts the zone ``CRACK_ZONE_CLEARANCE`` diameters clear of it. ``zone``: the zone hit (a
+    :class:`common.numerics.weights.Zone`; default the scene's first); ``x_crack`` the broken bonds' midpoint
+    deepest towards the zone's continuum edge."""
+    z = zone if zone is not None else scene.zones[0]
+    b0, b1 = z.extent
+    clear = CRACK_ZONE_CLEARANCE * 2.0 * scene.dem.mean_radius
+    if z.dem_side > 0:
+        move = b1 - x_crack + clear
+        start = b0 - move
+        fix = (f"move the zone at least {move * 1e3:.3g} mm towards x = 0 (regions.dem_start <= {start * 1e3:.4g} mm, "
+               f"now {b0 * 1e3:.4g} mm)")
+        short = start - scene.regions.dem_lead < 2.0 * scene.cnem.h
+    else:
+        move = x_crack - b0 + clear
+        end = b1 + move
+        fix = (f"move the zone at least {move * 1e3:.3g} mm towards x = length (regions.dem_end >= {end * 1e3:.4g} mm, "
+               f"now {b1 * 1e3:.4g} mm)")
+        short = scene.geometry.length - end - scene.regions.dem_lead < 2.0 * scene.cnem.h
+    if short:
         fix += f"; that leaves less than 2 h_C = {2e3 * scene.cnem.h:.3g} mm of pure CNEM: run model = dem"
     return (f"a crack entered the bridging zone [{b0 * 1e3:.4g}, {b1 * 1e3:.4g}] mm at t = {t * 1e6:.4g} us: "
             f"{n_bonds} bond(s) broke with midpoints up to x = {x_crack * 1e3:.4g} mm (DEM weight down to "
@@ -647,27 +664,35 @@ def _micro_strength(scene: Scene, bp) -> float:
 
 
 def _bridge_particles(scene: Scene, x: np.ndarray) -> np.ndarray:
-    """The bridge dofs (int64, increasing): centres in [b0, b1 + 2 R_mean] (their support meets the zone)."""
-    b0, b1 = scene.bridge
-    return np.flatnonzero((x[:, 0] >= b0) & (x[:, 0] <= b1 + 2.0 * scene.dem.mean_radius)).astype(np.int64)
+    """The bridge dofs (int64, increasing): centres in each zone and up to 2 R_mean beyond it on the DEM's side,
+    [b0, b1 + 2 R] or [b0 - 2 R, b1] (their support meets the zone)."""
+    d = 2.0 * scene.dem.mean_radius
+    keep = np.zeros(len(x), bool)
+    for z in scene.zones:
+        lo, hi = (z.b0, z.b1 + d) if z.dem_side > 0 else (z.b0 - d, z.b1)
+        keep |= (x[:, 0] >= lo) & (x[:, 0] <= hi)
+    return np.flatnonzero(keep).astype(np.int64)
 
 
 def _bridge_weights(scene: Scene, x: np.ndarray, pairs: np.ndarray) -> dict:
-    """The DEM's bridging-domain weights alpha_D = 1 - alpha(s), s = (x - b0) / L_B.
+    """The DEM's bridging-domain weights alpha_D = 1 - alpha(s) over every zone, s from the zone's continuum
+    edge (:func:`common.numerics.weights.zones_weight`).
 
     Particle masses, inertias and loads at the centre, bonds at the bond midpoint
-    (action = reaction, energy conserving: docs/physics.md section 3). The DEM lies in
-    [b0, L], so s is clipped below at 0 (a centre can only sit on b0 by round-off).
-    Bridge dofs: :func:`_bridge_particles`.
+    (action = reaction, energy conserving: docs/physics.md section 3). The DEM lies on the zone's
+    DEM side, so s is clipped below at 0 (a centre can only sit beyond the continuum edge in the lead,
+    or by round-off). Bridge dofs: :func:`_bridge_particles`.
     """
-    from common.numerics.weights import side_weight
+    from common.numerics.weights import zones_weight
 
-    b0, b1 = scene.bridge
-    cp = scene.coupling
+    zones, cp = scene.zones, scene.coupling
 
     def alpha_d(pos):
-        return side_weight("dem", pos, (b0, b1), cp.weight, cp.eps, cp.alpha)
+        return zones_weight("dem", pos, zones, cp.weight, cp.eps, cp.alpha)
+
+    def inside(pos):
+        return np.any([z.contains(pos) for z in zones], axis=0)
 
     xm = 0.5 * (x[pairs[:, 0], 0] + x[pairs[:, 1], 0])
     return {"w_particle": alpha_d(x[:, 0]), "w_bond": alpha_d(xm), "bridge": _bridge_particles(scene, x),
-            "in_zone": (x[:, 0] >= b0) & (x[:, 0] <= b1), "bond_in_zone": (xm >= b0) & (xm <= b1)}
+            "in_zone": inside(x[:, 0]), "bond_in_zone": inside(xm)}

@@ -117,6 +117,7 @@ class Coupler:
         self.l = l
         self.dt = dt
         self.x_B = mediator_nodes(b0, b1, h_B)
+        self.h_B = (b1 - b0) / (self.x_B.size - 1)  # the spacing used, m
         xc = cnem.positions[:, 0]
         xd = dem.positions[:, 0]
         for name, xs in (("cnem", xc), ("dem", xd)):

@@ -86,12 +86,19 @@ def steps_for_distance(scene: Scene, distance: float, dt: float) -> int:
 
 def build_engines(scene: Scene, progress: bool = False) -> dict:
     """The scene's engines as the processes build them: {"dem": ..., "cnem": ...} for a coupled scene,
-    one of them for a reference run (the CNEM with the scene's stabilisation and mass)."""
+    one of them for a reference run (1D: the chain and the bar; 3D: the CNEM with the scene's
+    stabilisation and mass)."""
+    if scene.dim == 1:   # the chain and the bar
+        from cnem_solver.bar1d import build_bar
+        from dem_solver.chain1d import build_chain
+
+        return ({"dem": build_chain(scene)} if scene.model != "cnem" else {}) | \
+            ({"cnem": build_bar(scene)} if scene.model != "dem" else {})
     from cnem_solver.beam3d import build_beam as build_cnem3d
     from dem_solver.beam3d import build_beam as build_dem3d
 
     if scene.dim != 3:
-        raise SceneError("dim", scene.dim, "3 for the in-process 3D engines")
+        raise SceneError("dim", scene.dim, "1 or 3")
     engines = {}
     if scene.model in ("dem", "coupled"):
         if scene.dem.engine == "lammps":   # the process's choice (dem_solver.participant.build_engine)

@@ -73,6 +73,8 @@ def main(args: ParticipantArgs) -> None:
                 tr.subscribe(P.to_interface(role))
             tr.watch(list(P.SOLVER_ROLES))
             hellos = _collect_hellos(tr, scene.transport)
+            for role in P.SOLVER_ROLES:  # before any work: an old adapter cannot be told several zones
+                P.check_zones_version(scene.zones, hellos[role]["version"], role)
             sides = {r: SideData.from_message(r, hellos[r]["bridge"]) for r in P.SOLVER_ROLES}
             dt = choose_dt(scene, min(s.dt_crit for s in sides.values()))
             n_steps = n_steps_for(scene, dt)
@@ -82,7 +84,7 @@ def main(args: ParticipantArgs) -> None:
             info = {"cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
                     "energy_scale": sum(float(hellos[r].get("energy_scale", 0.0)) for r in P.SOLVER_ROLES)}
             for role in P.SOLVER_ROLES:
-                tr.publish(P.to_solver(role), P.setup(dt, n_steps, scene.bridge, info, version=hellos[role]["version"]))
+                tr.publish(P.to_solver(role), P.setup_for(dt, n_steps, scene.zones, info, hellos[role]["version"], role))
             log.info("dt = %.4g s (critical: dem %.4g s, cnem %.4g s), %d steps, Cond(A) = %.4g",
                      dt, sides["dem"].dt_crit, sides["cnem"].dt_crit, n_steps, coupler.cond_A)
 
@@ -99,7 +101,7 @@ def main(args: ParticipantArgs) -> None:
             attrs = {
                 "role": "interface", "run_id": args.run_id, "dt": dt, "n_steps": n_steps, "model": scene.model,
                 "dim": scene.dim, "cond_A": coupler.cond_A, "n_mediator": coupler.n_mediator,
-                "h_B": float(np.diff(coupler.x_B).mean()) if scene.dim == 1 else float(coupler.h_B), "l": coupler.l, "L_B": cp.L_B,
+                "h_B": float(coupler.h_B), "l": coupler.l, "L_B": cp.L_B,
                 "dt_crit_dem": sides["dem"].dt_crit, "dt_crit_cnem": sides["cnem"].dt_crit,
                 "setup_s": step.setup_s, "affinity": placed, "scene": scene.text}
             if meta is not None:

@@ -19,6 +19,7 @@ import numpy as np
 from common.errors import SolverError
 from interface_server.coupling import SideData
 from interface_server.coupling3d import Circle, make_coupler
+from interface_server.zones import ZonedCoupler
 
 log = logging.getLogger(__name__)
 
@@ -26,10 +27,18 @@ COND_LIMIT = 1e12  # beyond this the per-step solve loses more than 4 of the 16 
 
 
 def build_coupler(scene, cnem: SideData, dem: SideData, dt: float):
-    """The scene's coupler: 1D, or 3D with the beam's circular section of radius D/2."""
+    """The scene's coupler: 1D, or 3D with the beam's circular section of radius D/2; with several
+    bridging zones one per zone (:class:`interface_server.zones.ZonedCoupler`)."""
     cp = scene.coupling
     options = {"section": Circle(0.5 * scene.geometry.diameter)} if scene.dim == 3 else {}
-    return make_coupler(cnem, dem, scene.bridge, cp.h_B, cp.junction_length, dt, **options)
+
+    def make(c: SideData, d: SideData, zone: tuple[float, float]):
+        return make_coupler(c, d, zone, cp.h_B, cp.junction_length, dt, **options)
+
+    zones = scene.zones
+    if len(zones) == 1:
+        return make(cnem, dem, zones[0].extent)
+    return ZonedCoupler(cnem, dem, zones, make, dt)
 
 
 def check_conditioning(cond: float, scene) -> None:
@@ -66,22 +75,23 @@ WEIGHT_TOL = 1e-9
 
 def check_weights(role: str, side: SideData, scene) -> None:
     """The weights a solver sent with its bridge (protocol version 2) are the scene's weight law at
-    the dofs' positions (:func:`common.numerics.weights.side_weight`; a dof within 1e-9 L of a zone
+    the dofs' positions (:func:`common.numerics.weights.zones_weight`, every zone; a dof within 1e-9 L of a zone
     end may take either side's value, the 1D models' rule); ProtocolError naming the sender, the
     worst dof and both values otherwise: a model weighted by another law would couple silently wrong."""
     from common.errors import ProtocolError
-    from common.numerics.weights import side_weight
+    from common.numerics.weights import zones_weight
 
     if side.weights is None:
         return
-    cp, x = scene.coupling, side.positions[:, 0]
-    law = [side_weight(role, x, scene.bridge, cp.weight, cp.eps, cp.alpha, snap=snap)
+    cp, x, zones = scene.coupling, side.positions[:, 0], scene.zones
+    law = [zones_weight(role, x, zones, cp.weight, cp.eps, cp.alpha, snap=snap)
            for snap in (0.0, 1e-9 * scene.geometry.length)]
     off = np.minimum(np.abs(side.weights - law[0]), np.abs(side.weights - law[1]))
     if off.max() > WEIGHT_TOL:
         k = int(np.argmax(off))
+        where = ", ".join(f"[{z.b0:g}, {z.b1:g}] m" for z in zones)
         raise ProtocolError(f"{role}: bridge weights are not the scene's weight law ({cp.weight}, eps = {cp.eps:g}, "
-                            f"zone [{scene.bridge[0]:g}, {scene.bridge[1]:g}] m): {int(np.sum(off > WEIGHT_TOL))} "
+                            f"zone {where}): {int(np.sum(off > WEIGHT_TOL))} "
                             f"dofs off, the worst at x = {x[k]:.6g} m: {side.weights[k]:.6g}, the law "
                             f"{law[0][k]:.6g}")
 

@@ -56,8 +56,8 @@ def test_versions_and_the_weights_field():
     v1 = P.hello("dem", "r", b, 10, 1) | {"version": 1}
     assert P.expect(v1, ("hello",), "dem", run_id="r") is v1  # version 1 is still accepted
     assert P.setup(1e-7, 10, (0.0, 1.0), version=1)["version"] == 1  # and answered in its own version
-    with pytest.raises(ProtocolError, match="speaks protocol version 3"):
-        P.expect(P.hello("dem", "r", b, 10, 1) | {"version": 3}, ("hello",), "dem", run_id="r")
+    with pytest.raises(ProtocolError, match="speaks protocol version 4"):
+        P.expect(P.hello("dem", "r", b, 10, 1) | {"version": 4}, ("hello",), "dem", run_id="r")
     bad = dict(b, weights=np.array([0.5, 1.2, 0.0]))
     with pytest.raises(ProtocolError, match="'weights'"):
         P.validate(P.hello("dem", "r", bad, 10, 1), "dem", run_id="r")  # a weight outside [0, 1]

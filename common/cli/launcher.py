@@ -616,16 +616,20 @@ def run_attributes(scene: Scene, run_id: str, wall: float, failed: Child | None)
     """Root attributes of run.h5: what the report needs to interpret the processes' files."""
     from common.numerics.model1d import packet_parameters
 
-    b0, b1 = scene.bridge
+    zones = scene.zones
+    b0, b1 = zones[0].extent if zones else scene.bridge
     attrs = {"run_id": run_id, "scene_name": scene.name, "model": scene.model, "load_kind": scene.load.kind,
              "wall_time_s": wall, "status": "ok" if failed is None else "error",
              "bridge_x0": b0, "bridge_x1": b1, "length": scene.geometry.length}
+    if len(zones) > 1 or (zones and zones[0].dem_side < 0):  # bridge_x0/x1: the first of them
+        attrs["zones"] = [[float(z.b0), float(z.b1), float(z.dem_side)] for z in zones]
     if failed is not None:
         attrs["failed_role"] = failed.role
     if scene.model == "coupled":
         if scene.load.kind == "packet":
             x0 = packet_parameters(scene)[1]
-            source = "dem" if x0 > b1 else "cnem"
+            d0, d1 = scene.dem_region
+            source = "dem" if d0 < x0 < d1 else "cnem"
         else:
             source = "dem"  # the free end loaded is the DEM's
         attrs["source_side"] = source

@@ -60,17 +60,18 @@ def spall_plane(midpoints: np.ndarray, t_fail: np.ndarray, *, x_free: float, bin
     return out
 
 
-def crack_in_zone(midpoints: np.ndarray | None, t_fail: np.ndarray | None, zone: tuple[float, float]) -> dict:
+def crack_in_zone(midpoints: np.ndarray | None, t_fail: np.ndarray | None, zone) -> dict:
     """``crack_in_zone_time`` (s), ``crack_in_zone_x`` (m) and ``crack_in_zone_bonds``: the first failure among
-    the bonds whose midpoint lies in the bridging zone ``zone`` = (b0, b1) m (DEM weight < 1), the largest
-    midpoint x of those broken then, and how many broke by the end; None / 0 when none did (or nothing was
-    recorded)."""
+    the bonds whose midpoint lies in the bridging zone ``zone`` = (b0, b1) m (DEM weight < 1; or in any of
+    several, a list of (b0, b1)), the largest midpoint x of those broken then, and how many broke by the
+    end; None / 0 when none did (or nothing was recorded)."""
     out = {"crack_in_zone_time": None, "crack_in_zone_x": None, "crack_in_zone_bonds": 0}
     if midpoints is None or t_fail is None or np.size(t_fail) == 0:
         return out
     last = np.asarray(t_fail)[-1] if np.ndim(t_fail) == 2 else np.asarray(t_fail)
     x = np.asarray(midpoints)[:, 0]
-    hit = np.isfinite(last) & (x >= zone[0]) & (x <= zone[1])
+    zones = [zone] if np.ndim(zone) == 1 else list(zone)
+    hit = np.isfinite(last) & np.any([(x >= z[0]) & (x <= z[1]) for z in zones], axis=0)
     if not hit.any():
         return out
     t0 = float(last[hit].min())
@@ -95,7 +96,8 @@ def crack_zone_metrics(run: dict) -> dict:
         return {}
     if scene.model != "coupled" or scene.dem.failure == "none":
         return {}
-    out = crack_in_zone(d.get("fracture/bond_midpoint"), d.get("fracture/bond_t_fail"), scene.bridge)
+    out = crack_in_zone(d.get("fracture/bond_midpoint"), d.get("fracture/bond_t_fail"),
+                        [z.extent for z in scene.zones])
     out["crack_in_zone_note"] = None if out["crack_in_zone_time"] is None else (
         f"bonds broke in the bridging zone (coupling.on_crack_in_zone = {scene.coupling.on_crack_in_zone}): the "
         "continuum holds the particles there, the fracture in the zone is not the DEM's")

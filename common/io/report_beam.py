@@ -18,7 +18,8 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
     and u_mean its time mean over the whole periods of f0 that the run holds.
     """
     from common.io.scene import loads_scene
-    from common.numerics.beam_theory import beam_theory, notched_box_theory, response_along_load, response_metrics
+    from common.io.compare import free_end
+    from common.numerics.beam_theory import beam_theory, notched_box_theory, response_metrics
 
     text = run.get("scene") or next((run[r]["attrs"].get("scene") for r in solver_roles if run[r]["attrs"].get("scene")),
                                     None)
@@ -33,8 +34,6 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
     if scene.load.kind == "pulse":
         return _spall_metrics(run, scene, solver_roles)
     g, m, ld = scene.geometry, scene.material, scene.load
-    role = "dem" if "dem" in solver_roles else (solver_roles[0] if solver_roles else None)
-    d = _role_data(run, role) if role else None
     if g.kind == "notched-box":  # no closed-form theory: the 1D estimate, labelled as one
         est = notched_box_theory(scene)
         out = {"theory_u_mean": None, "theory_f0": None, "response": est["response"], "u_mean": None, "f0": None,
@@ -51,12 +50,10 @@ def _beam_metrics(run: dict, solver_roles: list[str]) -> dict:
         tension = ld.kind == "step"  # a bar in tension: the next longitudinal modes f1 = 3 f0, f2 = 5 f0 too
     if tension:
         out.update({"theory_f1": th["f1"], "theory_f2": th["f2"], "f1": None, "f2": None})
-    if d is None:
+    fe = free_end(run, scene)  # the DEM's free end, or the CNEM's where the DEM holds none (CNEM | DEM | CNEM)
+    if fe is None:
         return out
-    t = _array(d, "time")
-    y = response_along_load(ld.kind, _array(d, "free_end/displacement"), _array(d, "free_end/rotation"))
-    if t is None or y is None:
-        return out
+    t, y, _ = fe
     m_ = response_metrics(t, y, higher_modes=(3, 5) if tension else ())
     out.update({k: v for k, v in m_.items() if v is not None})
     return out

@@ -36,6 +36,7 @@ from common.io.scene_sections import (  # noqa: F401 (the scene's names, importa
     GEOMETRIES, Geometry, Load, LOAD_KINDS, Material, MODELS, Outputs, PACKET_CLEARANCE, Regions,
     Scene, Time, Transport, WEIGHTS)
 from common.io.units import parse_quantity
+from common.numerics.model1d import default_packet_center
 
 
 # --------------------------------------------------------------------------- schema
@@ -59,7 +60,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
             "ranks": ("int", "[1,4096]")},
     "cnem": {"h": ("length", ">0"), "stabilisation": ("dimensionless", "[0,1]"),
              "mass": ("choice:inertia,lumped", "")},
-    "regions": {"dem_start": ("length", ">=0"), "dem_lead": ("length|auto", ">=0"),
+    "regions": {"dem_start": ("length", ">=0"), "dem_lead": ("length|auto", ">=0"), "dem_end": ("length|auto", ">0"),
                 "dem": ("choice:given,auto", ""), "auto_threshold": ("dimensionless", "(0,1]"),
                 "auto_record": ("str", "")},
     "coupling": {"weight": ("choice:" + ",".join(WEIGHTS), ""), "alpha": ("dimensionless", "(0,1)"),
@@ -458,29 +459,7 @@ def _check_consistency(s: Scene) -> None:
     if s.model != "dem" and s.cnem.h > L / 4:
         errs.append(SceneError("cnem.h", s.cnem.h, f"at most length/4 = {L / 4:g} m"))
     if s.model == "coupled":
-        b0, b1 = s.bridge
-        lb, hb = (s.coupling.L_B, s.coupling.h_B)
-        lb, hb = (f"auto = {v:g} m (paper 4.3 rule; set it by hand)" if k in s.coupling.auto else v
-                  for k, v in (("L_B", lb), ("h_B", hb)))
-        if not 0 < b0 < L:
-            errs.append(SceneError("regions.dem_start", b0, f"inside (0, length = {L:g} m)"))
-        elif b1 >= L:
-            errs.append(SceneError("coupling.L_B", lb, f"dem_start + L_B below length = {L:g} m"))
-        if s.coupling.L_B < 2 * max(r, s.cnem.h):
-            errs.append(SceneError("coupling.L_B", lb, f">= 2 max(particle spacing, h_C) = {2 * max(r, s.cnem.h):g} m "
-                                   "so both models have dofs in it"))
-        if s.coupling.h_B > s.coupling.L_B / 2:
-            errs.append(SceneError("coupling.h_B", hb, f"<= L_B/2 = {s.coupling.L_B / 2:g} m (two mediator cells "
-                                   "at least)"))
-        if s.dim == 1 and s.coupling.h_B < r * (1 - 1e-9):
-            errs.append(SceneError("coupling.h_B", hb, f">= the chain's spacing 2 dem.mean_radius = {r:g} m in 1D "
-                                   "(a finer mediator has more nodes than the particles it couples: A is singular)"))
-        if s.regions.dem_lead >= b0:
-            errs.append(SceneError("regions.dem_lead", s.regions.dem_lead, f"below dem_start = {b0:g} m"))
-        if 0 < b0 < 2 * s.cnem.h:
-            errs.append(SceneError("regions.dem_start", b0, f">= 2 h_C = {2 * s.cnem.h:g} m (a pure CNEM part)"))
-        if b1 < L and L - b1 < 2 * r:
-            errs.append(SceneError("coupling.L_B", lb, "leaves no pure DEM part; make it smaller"))
+        _check_zones(s, errs, r)
     if s.load.kind in ("step", "transverse", "torque") and "right" in s.bc.clamped:
         errs.append(SceneError("bc.clamped", list(s.bc.clamped), f"the loaded end x = length free: a {s.load.kind} "
                                "load at a clamped end does nothing (clamp \"left\" only, or load.kind = velocity/none)"))
@@ -489,11 +468,54 @@ def _check_consistency(s: Scene) -> None:
     if s.time.dt is not None and s.time.dt > s.time.duration:
         errs.append(SceneError("time.dt", s.time.dt, f"<= time.duration = {s.time.duration:g} s"))
     for cp in s.outputs.checkpoints:
-        ext = s.dem_extent if cp.model == "dem" else s.cnem_extent
-        if ext is not None and not ext[0] <= cp.x <= ext[1]:
-            errs.append(SceneError(f"outputs.checkpoints.{cp.name}.x", cp.x,
-                                   f"inside the {cp.model} extent [{ext[0]:g}, {ext[1]:g}] m"))
+        exts = ([s.dem_extent] if s.dem_extent else []) if cp.model == "dem" else list(s.cnem_extents)
+        if exts and not any(e[0] <= cp.x <= e[1] for e in exts):
+            errs.append(SceneError(f"outputs.checkpoints.{cp.name}.x", cp.x, f"inside the {cp.model} extent "
+                                   + " or ".join(f"[{e[0]:g}, {e[1]:g}] m" for e in exts)))
     errs.raise_if_any()
+
+
+def _check_zones(s: Scene, errs: _Errors, r: float) -> None:
+    """A coupled scene's DEM region and bridging zones: each zone inside the body with a pure CNEM part of
+    2 h_C beside it, both models having dofs in it, a pure DEM part between zones."""
+    L = s.geometry.length
+    (a, b), L_B = s.dem_region, s.coupling.L_B
+    lb, hb = (f"auto = {v:g} m (paper 4.3 rule; set it by hand)" if k in s.coupling.auto else v
+              for k, v in (("L_B", L_B), ("h_B", s.coupling.h_B)))
+    if s.regions.dem_end is not None and not a < b <= L:
+        errs.append(SceneError("regions.dem_end", b, f"in (dem_start = {a:g} m, length = {L:g} m]"))
+        return
+    if not a < L:
+        errs.append(SceneError("regions.dem_start", a, f"inside (0, length = {L:g} m)"))
+        return
+    if a <= 0 and b >= L:
+        errs.append(SceneError("regions.dem_start", a, f"inside (0, length = {L:g} m), or 0 with regions.dem_end "
+                               "below the length (a DEM at the body's start)"))
+        return
+    pure_dem = (b - a) - L_B * len(s.zones)
+    if pure_dem < 2 * r:
+        errs.append(SceneError("coupling.L_B", lb, (f"leaves no pure DEM part in [{a:g}, {b:g}] m ({len(s.zones)} "
+                               f"zone(s) of L_B); make it smaller" + (" or the DEM region longer"
+                                                                       if len(s.zones) > 1 else ""))))
+    if s.coupling.L_B < 2 * max(r, s.cnem.h):
+        errs.append(SceneError("coupling.L_B", lb, f">= 2 max(particle spacing, h_C) = {2 * max(r, s.cnem.h):g} m "
+                               "so both models have dofs in it"))
+    if s.coupling.h_B > s.coupling.L_B / 2:
+        errs.append(SceneError("coupling.h_B", hb, f"<= L_B/2 = {s.coupling.L_B / 2:g} m (two mediator cells "
+                               "at least)"))
+    if s.dim == 1 and s.coupling.h_B < r * (1 - 1e-9):
+        errs.append(SceneError("coupling.h_B", hb, f">= the chain's spacing 2 dem.mean_radius = {r:g} m in 1D "
+                               "(a finer mediator has more nodes than the particles it couples: A is singular)"))
+    lead = s.regions.dem_lead
+    if a > 0 and lead >= a:
+        errs.append(SceneError("regions.dem_lead", lead, f"below dem_start = {a:g} m"))
+    if b < L and lead >= L - b:
+        errs.append(SceneError("regions.dem_lead", lead, f"below length - dem_end = {L - b:g} m"))
+    if 0 < a < 2 * s.cnem.h:
+        errs.append(SceneError("regions.dem_start", a, f">= 2 h_C = {2 * s.cnem.h:g} m (a pure CNEM part)"))
+    if b < L and L - b < 2 * s.cnem.h:
+        errs.append(SceneError("regions.dem_end", b, f"<= length - 2 h_C = {L - 2 * s.cnem.h:g} m (a pure CNEM "
+                               "part)"))
 
 
 def _check_packet(s: Scene, errs: _Errors) -> None:
@@ -515,13 +537,12 @@ def _check_packet(s: Scene, errs: _Errors) -> None:
         # the envelope must be negligible (< 5e-6) in the zone: the packet starts in one pure part
         k = 2 * math.pi / ld.wavelength if ld.wavelength is not None else ld.kh / s.cnem.h
         width = ld.width if ld.width is not None else 2 * math.pi / k
-        b0, b1 = s.bridge
-        x0 = ld.center if ld.center is not None else b1 + 0.6 * (L - b1)
-        gap = min(abs(x0 - b0), abs(x0 - b1)) if not b0 <= x0 <= b1 else 0.0
-        if gap < PACKET_CLEARANCE * width:
-            errs.append(SceneError("load.center", ld.center if ld.center is not None else "auto",
-                                   f"at least {PACKET_CLEARANCE} widths ({PACKET_CLEARANCE * width:g} m) from the "
-                                   f"bridging zone [{b0:g}, {b1:g}] m"))
+        x0 = ld.center if ld.center is not None else default_packet_center(s)
+        for z in s.zones:
+            if float(z.distance(x0)) < PACKET_CLEARANCE * width:
+                errs.append(SceneError("load.center", ld.center if ld.center is not None else "auto",
+                                       f"at least {PACKET_CLEARANCE} widths ({PACKET_CLEARANCE * width:g} m) from "
+                                       f"the bridging zone [{z.b0:g}, {z.b1:g}] m"))
 
 
 # --------------------------------------------------------------------------- files, overrides

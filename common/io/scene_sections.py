@@ -127,6 +127,12 @@ class Regions:
     """Model extents along x. The DEM occupies [dem_start - dem_lead, length], the CNEM
     [0, dem_start + L_B]; the bridging zone is [dem_start, dem_start + L_B].
 
+    ``dem_end`` (None, ``"auto"`` in a file: the body's end x = length): a DEM region that stops
+    inside the body, [dem_start, dem_end], has a second bridging zone [dem_end - L_B, dem_end] and
+    a second CNEM part [dem_end - L_B, length] (CNEM | DEM | CNEM); ``dem_start = 0`` with such an
+    end puts the DEM at the body's start (DEM | CNEM, one zone). The DEM is packed ``dem_lead``
+    beyond each zone.
+
     ``dem_lead`` (coupled): the DEM packing starts that far before the zone, so that particle
     centres reach the zone's face x = dem_start (a packing's centres stop ~R inside its own end
     face, and the coupler shrinks the zone to the particles' hull); the particles in the lead
@@ -145,6 +151,7 @@ class Regions:
 
     dem_start: float = 0.01  # m
     dem_lead: float = 0.0  # m
+    dem_end: float | None = None  # m; None: the body's end
     dem: str = "given"
     auto_threshold: float = 0.5
     auto_record: str = ""
@@ -319,10 +326,38 @@ class Scene:
 
     # ---- derived extents (m)
     @property
+    def dem_region(self) -> tuple[float, float]:
+        """[start, end] of the DEM region along x (coupled model), zones included, m."""
+        end = self.regions.dem_end
+        return (self.regions.dem_start, self.geometry.length if end is None else end)
+
+    @property
+    def zones(self) -> tuple:
+        """The bridging zones (:class:`common.numerics.weights.Zone`), increasing along x: one at the DEM
+        region's start when it starts inside the body (DEM beyond it), one at its end when it ends inside
+        the body (DEM before it). For a reference run (``dem``, ``cnem``): where the coupled scene's are
+        (its check points and packet are placed by them)."""
+        from common.numerics.weights import Zone
+
+        (a, b), L_B, L = self.dem_region, self.coupling.L_B, self.geometry.length
+        out = []
+        if a > 0:
+            out.append(Zone(a, a + L_B, 1))
+        if b < L:
+            out.append(Zone(b - L_B, b, -1))
+        return tuple(out)
+
+    @property
     def bridge(self) -> tuple[float, float]:
-        """Bridging zone [b0, b1] along x (coupled model)."""
-        b0 = self.regions.dem_start
-        return (b0, b0 + self.coupling.L_B)
+        """Bridging zone [b0, b1] along x (coupled model) of a scene with one zone and the DEM beyond it
+        (the layout every part knew before several zones); ValueError otherwise: use :attr:`zones`."""
+        zs = self.zones
+        if not zs or (len(zs) == 1 and zs[0].dem_side > 0):
+            b0 = self.regions.dem_start
+            return (b0, b0 + self.coupling.L_B)
+        raise ValueError(f"this part of bdcouple knows one bridging zone with the DEM beyond it; the scene has "
+                         f"{len(zs)} zone(s) ({', '.join(f'[{z.b0:g}, {z.b1:g}] m' for z in zs)}): not yet supported "
+                         "here")
 
     @property
     def dem_extent(self) -> tuple[float, float] | None:
@@ -331,14 +366,30 @@ class Scene:
             return None
         if self.model == "dem":
             return (0.0, self.geometry.length)
-        return (self.regions.dem_start - self.regions.dem_lead, self.geometry.length)
+        (a, b), lead, L = self.dem_region, self.regions.dem_lead, self.geometry.length
+        return (a - lead if a > 0 else 0.0, b + lead if b < L else L)
+
+    @property
+    def cnem_extents(self) -> tuple[tuple[float, float], ...]:
+        """The CNEM's parts [x0, x1] along x: (), one, or two (CNEM | DEM | CNEM), m."""
+        if self.model == "dem":
+            return ()
+        L = self.geometry.length
+        if self.model == "cnem":
+            return ((0.0, L),)
+        (a, b), L_B = self.dem_region, self.coupling.L_B
+        return tuple(p for p, on in (((0.0, a + L_B), a > 0), ((b - L_B, L), b < L)) if on)
 
     @property
     def cnem_extent(self) -> tuple[float, float] | None:
-        """[x0, x1] of the CNEM, or None when the model has no CNEM."""
-        if self.model == "dem":
+        """[x0, x1] of a CNEM in one part, or None when the model has no CNEM; ValueError for two parts
+        (use :attr:`cnem_extents`)."""
+        parts = self.cnem_extents
+        if not parts:
             return None
-        return (0.0, self.geometry.length if self.model == "cnem" else self.bridge[1])
+        if len(parts) > 1:
+            raise ValueError(f"the CNEM has {len(parts)} parts here ({parts}); this part of bdcouple knows one")
+        return parts[0]
 
     @property
     def roles(self) -> tuple[str, ...]:

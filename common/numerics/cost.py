@@ -116,27 +116,29 @@ def particle_count(scene) -> int:
 
 def cnem_node_count(scene) -> int:
     """CNEM nodes (0 without a CNEM)."""
-    ext = scene.cnem_extent
-    if ext is None:
-        return 0
-    h, length = scene.cnem.h, ext[1] - ext[0]
-    if scene.dim == 1:
-        return int(round(length / h)) + 1
-    g = scene.geometry
-    if g.kind == "notched-box":
-        return _layers(length, h) * _layers(g.width, h) * _layers(g.height, h)
-    return _layers(length, h, "ceil") * _rings(g.diameter / 2.0, h)
+    total = 0
+    for x0, x1 in scene.cnem_extents:  # one part, or two (CNEM | DEM | CNEM)
+        h, length = scene.cnem.h, x1 - x0
+        if scene.dim == 1:
+            total += int(round(length / h)) + 1
+            continue
+        g = scene.geometry
+        if g.kind == "notched-box":
+            total += _layers(length, h) * _layers(g.width, h) * _layers(g.height, h)
+        else:
+            total += _layers(length, h, "ceil") * _rings(g.diameter / 2.0, h)
+    return total
 
 
 def mediator_node_count(scene) -> int:
     """Mediator nodes of the bridging zone (0 unless coupled)."""
     if scene.model != "coupled":
         return 0
-    h_B, L_B = scene.coupling.h_B, scene.coupling.L_B
+    h_B, L_B, n_z = scene.coupling.h_B, scene.coupling.L_B, len(scene.zones)
     if scene.dim == 1:
-        return int(round(L_B / h_B)) + 1
+        return n_z * (int(round(L_B / h_B)) + 1)
     inset = HULL_INSET_RADII * scene.dem.mean_radius
-    return _layers(max(L_B - inset, h_B), h_B) * _rings(max(scene.geometry.diameter / 2.0 - inset, h_B), h_B)
+    return n_z * _layers(max(L_B - inset, h_B), h_B) * _rings(max(scene.geometry.diameter / 2.0 - inset, h_B), h_B)
 
 
 def bridge_dof_count(scene, particles: int | None = None) -> int:
@@ -144,18 +146,21 @@ def bridge_dof_count(scene, particles: int | None = None) -> int:
     and the CNEM's node layers in [b0, b1] plus the one below b0 (its support reaches the zone)."""
     if scene.model != "coupled":
         return 0
-    b0, b1 = scene.bridge
     R = scene.dem.mean_radius
     n_p = particle_count(scene) if particles is None else particles
     x0, x1 = scene.dem_extent
     dem_len = (x1 - x0) + (CLAMP_DEPTH_RADII * R if scene.dim == 3 and "right" in scene.bc.clamped else 0.0)
-    n_pb = n_p * min(1.0, (b1 - b0 + 2.0 * R) / dem_len)
     h = scene.cnem.h
-    n_x = _layers(b1, h, "ceil") - 1
-    spacing = b1 / n_x
-    layers = math.floor(b1 / spacing + 1e-9) - math.ceil(b0 / spacing - 1e-9) + 2
     per_layer = 1 if scene.dim == 1 else _rings(scene.geometry.diameter / 2.0, h)
-    return int(round(n_pb)) + layers * per_layer
+    n_pb, n_cb = 0.0, 0
+    for z in scene.zones:
+        n_pb += n_p * min(1.0, (z.b1 - z.b0 + 2.0 * R) / dem_len)
+        p0, p1 = next(p for p in scene.cnem_extents if p[0] <= z.b0 + 1e-9 and z.b1 <= p[1] + 1e-9)
+        n_x = _layers(p1 - p0, h, "ceil") - 1
+        spacing = (p1 - p0) / n_x
+        # the layers in the zone and the one beyond its continuum edge (its support reaches the zone)
+        n_cb += (math.floor((z.b1 - p0) / spacing + 1e-9) - math.ceil((z.b0 - p0) / spacing - 1e-9) + 2) * per_layer
+    return int(round(min(n_pb, n_p))) + n_cb
 
 
 def critical_dt(scene) -> float:

@@ -18,32 +18,57 @@ import numpy as np
 from common.errors import SceneError
 from common.numerics.sampling import energy_sample
 from common.numerics.spring1d import Spring1D
-from common.numerics.weights import continuum_weight
+from common.numerics.weights import zones_weight
 
 _TOL = 1e-9  # relative position tolerance for "on the zone boundary"
+
+
+def _pure_parts(scene, z) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The pure CNEM and pure DEM parts [x0, x1] on either side of zone ``z`` (up to the next zone or the
+    body's end), m."""
+    L = scene.geometry.length
+    ends = sorted({0.0, L} | {v for o in scene.zones if o is not z for v in (o.b0, o.b1)})
+    before = max([e for e in ends if e <= z.b0 + 1e-12 * L], default=0.0)
+    after = min([e for e in ends if e >= z.b1 - 1e-12 * L], default=L)
+    left, right = (before, z.b0), (z.b1, after)
+    return (left, right) if z.dem_side > 0 else (right, left)
 
 
 def default_checkpoints(scene) -> list[tuple[str, str, float]]:
     """The paper's four check points (name, model, x), placed by the regions of the scene.
 
-    In the pure CNEM part at a third of it; in the bridging zone at its middle (one for each
-    model); in the pure DEM part at a quarter of it from the zone. For reference runs the
-    same x are used (the bridging zone of the coupled scene is where it would be).
+    About the first bridging zone: in the pure CNEM part at a third of it from the body's end; in
+    the zone at its middle (one for each model); in the pure DEM part at a quarter of it from the
+    zone. For reference runs the same x are used (the zones of the coupled scene are where they
+    would be).
     """
+    z = scene.zones[0] if scene.zones else None
+    if z is None:  # a reference run whose regions leave no zone: the classic layout's x
+        from common.numerics.weights import Zone
+        z = Zone(*scene.bridge, 1)
+    (c0, c1), (d0, d1) = _pure_parts(scene, z) if scene.zones else ((0.0, z.b0), (z.b1, scene.geometry.length))
+    mid = 0.5 * (z.b0 + z.b1)
+    if z.dem_side > 0:
+        xc, xd = c0 + (c1 - c0) / 3.0, d0 + 0.25 * (d1 - d0)
+    else:
+        xc, xd = c1 - (c1 - c0) / 3.0, d1 - 0.25 * (d1 - d0)
+    return [("CnemCheckPoint", "cnem", xc), ("OverlapCnemCheckPoint", "cnem", mid),
+            ("OverlapDemCheckPoint", "dem", mid), ("DemCheckPoint", "dem", xd)]
+
+
+def default_packet_center(scene) -> float:
+    """``load.center = "auto"``: 60 % along the pure DEM part of the scene's (coupled) layout, m."""
     L = scene.geometry.length
-    b0, b1 = scene.bridge
-    mid = 0.5 * (b0 + b1)
-    return [("CnemCheckPoint", "cnem", b0 / 3.0), ("OverlapCnemCheckPoint", "cnem", mid),
-            ("OverlapDemCheckPoint", "dem", mid), ("DemCheckPoint", "dem", b1 + 0.25 * (L - b1))]
+    lo = max([z.b1 for z in scene.zones if z.dem_side > 0], default=0.0)
+    hi = min([z.b0 for z in scene.zones if z.dem_side < 0], default=L)
+    return lo + 0.6 * (hi - lo)
 
 
 def packet_parameters(scene) -> tuple[float, float, float, float]:
     """(k, x0, width, amplitude) of the scene's wave packet (SI)."""
     ld = scene.load
     k = 2 * math.pi / ld.wavelength if ld.wavelength is not None else ld.kh / scene.cnem.h
-    b1 = scene.bridge[1]
-    L = scene.geometry.length
-    x0 = ld.center if ld.center is not None else b1 + 0.6 * (L - b1)
+    x0 = ld.center if ld.center is not None else default_packet_center(scene)
     width = ld.width if ld.width is not None else 2 * math.pi / k  # kh = 0 requires a width (scene check)
     return k, x0, width, ld.magnitude
 
@@ -190,50 +215,67 @@ class Model1D:
         return {"fields/time": self.sys.t, "fields/u": self.sys.u.copy(), "fields/v": self.sys.v.copy()}
 
 
-def build_model1d(scene, role: str, extent: tuple[float, float], n_cells: int,
-                  lumped_end_masses: bool, force_weighting: str) -> Model1D:
-    """Assemble a 1D participant over ``extent`` with ``n_cells`` equal springs.
+def build_model1d(scene, role: str, extent, n_cells, lumped_end_masses: bool,
+                  force_weighting: str) -> Model1D:
+    """Assemble a 1D participant over ``extent`` with ``n_cells`` equal springs, or over several parts
+    (``extent`` a list of [x0, x1], ``n_cells`` a list): the CNEM of CNEM | DEM | CNEM. The parts are
+    one node array with no spring between them (each part its own bar).
 
-    Masses: rho A h per node (half at the two ends when ``lumped_end_masses``,
+    Masses: rho A h per node (half at the two ends of each part when ``lumped_end_masses``,
     as the lumped linear bar; the chain gives every particle a full mass).
     Weights (coupled model only): continuum weight alpha for the CNEM, 1 - alpha
-    for the DEM, at the node for masses and loads and at the spring midpoint for
-    springs (``bond``: action = reaction, energy conserving), or at the node for
-    the total spring force of that node (``particle``: paper eq. 69 as written,
-    applied alike in both models; it breaks action = reaction where the weight
-    changes between neighbours).
+    for the DEM (:func:`common.numerics.weights.zones_weight`, every zone of the scene), at the node
+    for masses and loads and at the spring midpoint for springs (``bond``: action = reaction, energy
+    conserving), or at the node for the total spring force of that node (``particle``: paper eq. 69
+    as written, applied alike in both models; it breaks action = reaction where the weight changes
+    between neighbours).
     """
-    x0, x1 = extent
+    parts = [tuple(extent)] if np.ndim(extent[0]) == 0 else [tuple(e) for e in extent]
+    cells = [n_cells] if np.ndim(n_cells) == 0 else list(n_cells)
     mat, geo = scene.material, scene.geometry
     A = geo.area
-    n = n_cells + 1
-    x = np.linspace(x0, x1, n)
-    h = (x1 - x0) / n_cells
-    mass = np.full(n, mat.rho * A * h)
-    if lumped_end_masses:
-        mass[[0, -1]] *= 0.5
-    k = np.full(n - 1, mat.E * A / h)
+    xs, ms, ks, hs = [], [], [], []
+    for (p0, p1), nc in zip(parts, cells):
+        xp = np.linspace(p0, p1, nc + 1)
+        hp = (p1 - p0) / nc
+        mp = np.full(nc + 1, mat.rho * A * hp)
+        if lumped_end_masses:
+            mp[[0, -1]] *= 0.5
+        if ks:
+            ks.append(np.zeros(1))  # no spring between two parts
+        xs.append(xp), ms.append(mp), ks.append(np.full(nc, mat.E * A / hp)), hs.append(hp)
+    x, mass, k = np.concatenate(xs), np.concatenate(ms), np.concatenate(ks)
+    n = x.size
+    h = hs[0]
+    if scene.load.kind == "packet":  # the spacing the packet's dispersion is taken at: its starting part's
+        xc0 = packet_parameters(scene)[1]
+        h = next((hp for (p0, p1), hp in zip(parts, hs) if p0 <= xc0 <= p1), h)
     xm = 0.5 * (x[1:] + x[:-1])
+    cut = k == 0.0  # the gaps between parts
 
     coupled = scene.model == "coupled"
     if coupled:
-        b0, b1 = scene.bridge
+        zones = scene.zones
         cp = scene.coupling
         tol = _TOL * geo.length
 
         def weight(pos):
-            s = (pos - b0) / (b1 - b0)
-            s = np.where(np.abs(pos - b0) < tol, 0.0, np.where(np.abs(pos - b1) < tol, 1.0, s))
-            a = continuum_weight(s, cp.weight, cp.eps, cp.alpha)
-            return a if role == "cnem" else 1.0 - a
+            return zones_weight(role, pos, zones, cp.weight, cp.eps, cp.alpha, snap=tol)
 
         w_node, w_spring = weight(x), weight(xm)
-        node_overlap = (x >= b0 - tol) & (x <= b1 + tol)
-        spring_overlap = (xm >= b0 - tol) & (xm <= b1 + tol)
-        # dofs whose hat-function support (x_{i-1}, x_{i+1}) meets the open zone (b0, b1)
-        left = np.concatenate([[x[0]], x[:-1]])
-        right = np.concatenate([x[1:], [x[-1]]])
-        bridge = np.flatnonzero((right > b0 + tol) & (left < b1 - tol))
+        node_overlap = np.zeros(n, bool)
+        spring_overlap = np.zeros(n - 1, bool)
+        bridge = np.zeros(n, bool)
+        # dofs whose hat-function support (x_{i-1}, x_{i+1}) within their part meets an open zone (b0, b1)
+        first = np.concatenate([[True], cut])
+        last = np.concatenate([cut, [True]])
+        left = np.where(first, x, np.concatenate([[x[0]], x[:-1]]))
+        right = np.where(last, x, np.concatenate([x[1:], [x[-1]]]))
+        for z in zones:
+            node_overlap |= z.contains(x, tol)
+            spring_overlap |= z.contains(xm, tol) & ~cut
+            bridge |= (right > z.b0 + tol) & (left < z.b1 - tol)
+        bridge = np.flatnonzero(bridge)
     else:
         w_node, w_spring = np.ones(n), np.ones(n - 1)
         node_overlap = np.zeros(n, bool)
@@ -291,7 +333,7 @@ def build_model1d(scene, role: str, extent: tuple[float, float], n_cells: int,
     for name, model, xc in specified:
         if coupled and model != role:
             continue
-        if not x0 - _TOL * L <= xc <= x1 + _TOL * L:
+        if not any(p0 - _TOL * L <= xc <= p1 + _TOL * L for p0, p1 in parts):
             continue
         cps.append((name, int(np.argmin(np.abs(x - xc))), float(xc)))
     return Model1D(role=role, scene=scene, sys=sysm, spacing=h, bridge_dofs=bridge,

@@ -15,6 +15,8 @@ energy and external work (alpha = beta = gamma, paper section 4.1).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from common.errors import SceneError
@@ -60,13 +62,62 @@ def side_weight(role: str, x: np.ndarray, zone: tuple[float, float], kind: str, 
     by round-off keeps the zone's clipped value), s = (x - b0) / (b1 - b0). The law every engine
     weighs its bridge dofs by, and the interface checks a ``hello``'s ``bridge.weights`` against.
     ``snap`` (m): a position within it of a zone end is on that end (the 1D models' rule)."""
-    b0, b1 = zone
+    return zones_weight(role, x, (Zone(float(zone[0]), float(zone[1]), 1),), kind, eps, alpha0, snap)
+
+
+@dataclass(frozen=True)
+class Zone:
+    """One bridging zone [b0, b1] along x (m); ``dem_side`` +1 when the DEM lies beyond b1 (the zone
+    at a DEM region's start, continuum on the left), -1 when it lies before b0 (at a region's end).
+    The normalised coordinate s runs from the continuum's edge (0) to the DEM's (1)."""
+
+    b0: float
+    b1: float
+    dem_side: int = 1
+
+    def s(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        return (x - self.b0) / (self.b1 - self.b0) if self.dem_side > 0 else (self.b1 - x) / (self.b1 - self.b0)
+
+    def distance(self, x: np.ndarray) -> np.ndarray:
+        """Distance of x from the zone (0 inside), m."""
+        x = np.asarray(x, dtype=float)
+        return np.maximum(np.maximum(self.b0 - x, x - self.b1), 0.0)
+
+    def contains(self, x: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        return (x >= self.b0 - tol) & (x <= self.b1 + tol)
+
+    @property
+    def extent(self) -> tuple[float, float]:
+        return (self.b0, self.b1)
+
+
+def nearest_zone(x: np.ndarray, zones) -> np.ndarray:
+    """Index of the zone nearest to each x (m), int (len(x),): the one whose law a position follows."""
     x = np.asarray(x, dtype=float)
-    s = (x - b0) / (b1 - b0)
-    if snap > 0:
-        s = np.where(np.abs(x - b0) < snap, 0.0, np.where(np.abs(x - b1) < snap, 1.0, s))
-    if role == "cnem":
-        return continuum_weight(np.minimum(s, 1.0), kind, eps, alpha0)
-    if role == "dem":
-        return discrete_weight(np.maximum(s, 0.0), kind, eps, alpha0)
-    raise ValueError(f"side_weight: role dem or cnem, not {role!r}")
+    if len(zones) == 1:
+        return np.zeros(x.shape, dtype=int)
+    return np.argmin(np.stack([z.distance(x) for z in zones]), axis=0)
+
+
+def zones_weight(role: str, x: np.ndarray, zones, kind: str, eps: float, alpha0: float = 0.5,
+                 snap: float = 0.0) -> np.ndarray:
+    """:func:`side_weight` over several zones: each position takes the law of its nearest zone (between
+    two zones both laws give the same 1 or 0: a pure part), with s oriented from the continuum's edge."""
+    if role not in ("cnem", "dem"):
+        raise ValueError(f"zones_weight: role dem or cnem, not {role!r}")
+    x = np.asarray(x, dtype=float)
+    out = np.empty(x.shape)
+    which = nearest_zone(x, zones)
+    for k, z in enumerate(zones):
+        m = which == k
+        s = z.s(x[m])
+        if snap > 0:
+            lo, hi = (z.b0, z.b1) if z.dem_side > 0 else (z.b1, z.b0)
+            s = np.where(np.abs(x[m] - lo) < snap, 0.0, np.where(np.abs(x[m] - hi) < snap, 1.0, s))
+        if role == "cnem":
+            out[m] = continuum_weight(np.minimum(s, 1.0), kind, eps, alpha0)
+        else:
+            out[m] = discrete_weight(np.maximum(s, 0.0), kind, eps, alpha0)
+    return out

@@ -1,4 +1,4 @@
-"""The bdcouple coupling protocol, version 2 (the spec is docs/protocol.md; version 1 is still spoken).
+"""The bdcouple coupling protocol, version 3 (the spec is docs/protocol.md; versions 1 and 2 are still spoken).
 
 Key expressions are ``bdcouple/<run_id>/<topic>``:
 
@@ -16,9 +16,12 @@ import numpy as np
 
 from common.errors import ParticipantDied, ProtocolError
 
-PROTOCOL_VERSION = 2
-#: versions this build accepts in a hello, and answers in its own: 2 adds the optional ``bridge.weights``
-SUPPORTED_VERSIONS = (1, 2)
+PROTOCOL_VERSION = 3
+#: versions this build accepts in a hello, and answers in its own: 2 adds the optional ``bridge.weights``,
+#: 3 the ``zones`` of a setup (several bridging zones; a zone with the DEM before it)
+SUPPORTED_VERSIONS = (1, 2, 3)
+#: the first version that knows several zones: an older solver is refused a scene that has them
+ZONES_VERSION = 3
 SOLVER_ROLES = ("dem", "cnem")
 ROLES = SOLVER_ROLES + ("interface",)
 
@@ -60,11 +63,37 @@ def error(reason: str) -> dict:
 
 # ---------------------------------------------------------------- interface -> solver
 def setup(dt: float, n_steps: int, zone: tuple[float, float], info: dict | None = None,
-          version: int = PROTOCOL_VERSION) -> dict:
+          version: int = PROTOCOL_VERSION, zones: list | None = None) -> dict:
     """Handshake answer: the agreed time step (s), the step count and the bridging zone (m), in the
-    version the solver's hello spoke (a version-1 adapter gets a version-1 setup)."""
-    return {"kind": "setup", "version": int(version), "dt": float(dt), "n_steps": int(n_steps),
-            "zone": [float(zone[0]), float(zone[1])], "info": info or {}}
+    version the solver's hello spoke (a version-1 adapter gets a version-1 setup). Version 3 adds
+    ``zones``: every zone as [b0, b1, dem_side] (dem_side +1: the DEM beyond b1, -1: before b0);
+    ``zone`` is then the first of them."""
+    msg = {"kind": "setup", "version": int(version), "dt": float(dt), "n_steps": int(n_steps),
+           "zone": [float(zone[0]), float(zone[1])], "info": info or {}}
+    if version >= ZONES_VERSION:
+        zs = zones if zones is not None else [[zone[0], zone[1], 1]]
+        msg["zones"] = [[float(z[0]), float(z[1]), int(z[2])] for z in zs]
+    return msg
+
+
+def setup_for(dt: float, n_steps: int, zones, info: dict, version: int, role: str) -> dict:
+    """The setup of a scene's ``zones`` (:class:`common.numerics.weights.Zone`) for a solver that spoke
+    ``version``; ProtocolError when that version cannot describe them (several zones, or a zone with
+    the DEM before it, need version 3)."""
+    check_zones_version(zones, version, role)
+    return setup(dt, n_steps, zones[0].extent, info, version=version,
+                 zones=[[z.b0, z.b1, z.dem_side] for z in zones])
+
+
+def check_zones_version(zones, version: int, role: str) -> None:
+    """ProtocolError when a solver speaking ``version`` cannot be told the scene's zones."""
+    classic = len(zones) == 1 and zones[0].dem_side > 0
+    if version < ZONES_VERSION and not classic:
+        raise ProtocolError(f"{role} speaks protocol version {version}, which knows one bridging zone with the DEM "
+                            f"beyond it; this scene has " + ", ".join(f"[{z.b0:g}, {z.b1:g}] m (DEM "
+                                                                       f"{'beyond' if z.dem_side > 0 else 'before'})"
+                                                                       for z in zones)
+                            + f": version {ZONES_VERSION} is needed")
 
 
 def corr(n: int, g: np.ndarray) -> dict:
@@ -170,6 +199,16 @@ def _zone(z):
     return None
 
 
+def _zones(zs):
+    if not isinstance(zs, list) or not 1 <= len(zs) <= 1000:
+        return f"a list of 1 to 1000 zones, got {type(zs).__name__}"
+    for z in zs:
+        if (not isinstance(z, list) or len(z) != 3 or _zone(z[:2]) or type(z[2]) is not int
+                or z[2] not in (-1, 1)):
+            return f"[b0, b1, dem_side] with b0 < b1 finite and dem_side -1 or 1, got {str(z)[:80]}"
+    return None
+
+
 def _info(d):
     if not isinstance(d, dict):
         return f"a map, got {type(d).__name__}"
@@ -244,6 +283,8 @@ def validate(msg, sender: str, topic: str | None = None, run_id: str | None = No
         why = _bridge(msg[field], msg) if field == "bridge" else check(msg[field])
         if why:
             raise ProtocolError(f"invalid '{kind}' from {sender}: '{field}' must be {why}")
+    if kind == "setup" and "zones" in msg and (why := _zones(msg["zones"])):  # version 3, optional before
+        raise ProtocolError(f"invalid 'setup' from {sender}: 'zones' must be {why}")
     if kind == "hello":
         if msg["role"] != sender:
             raise ProtocolError(f"invalid 'hello' from {sender}: it says it is {msg['role']!r}")

@@ -141,11 +141,11 @@ def advise_regions(scene: Scene) -> dict:
         L.append(f"  {note}")
     if ch.model == "dem":
         L.append(f"  the answer is the full DEM (`--set model=dem`, ~{fd(w_dem)}, {e_dem.particles:,} particles)"
-                 + ("" if any(r[0] <= scene.bridge[1] for r in ch.regions) else
+                 + ("" if not _holds(scene, ch.regions) else
                     f"; the coupled scene as given (DEM from {_mm(scene.regions.dem_start)}) holds the regions too, "
                     f"at ~{fd(w_given)}"))
-        if any(r[0] <= scene.bridge[1] for r in ch.regions):
-            L.append(f"  the coupled scene as given (zone [{_mm(scene.bridge[0])}, {_mm(scene.bridge[1])}]) leaves part "
+        if not _holds(scene, ch.regions):
+            L.append(f"  the coupled scene as given (zone {_zones_text(scene)}) leaves part "
                      f"of the regions to the zone or the continuum")
         out["wall_auto"] = w_dem
         L.append(f"  estimates: {costs}")
@@ -196,6 +196,17 @@ def explain_rules(scene: Scene) -> tuple[dict, list[str], list[str]]:
     values = {"h_B": cp.h_B, "L_B": cp.L_B, "l": l, "weight": cp.weight, "eps": cp.eps,
               "dem_lead": lead if lead > 0 else lead_rule}
     return values, lines, warns
+
+
+def _zones_text(scene: Scene) -> str:
+    return ", ".join(f"[{_mm(z.b0)}, {_mm(z.b1)}]" for z in scene.zones)
+
+
+def _holds(scene: Scene, regions) -> bool:
+    """Whether the scene's pure DEM part (between its zones) holds every region (a, b) m."""
+    lo = max([z.b1 for z in scene.zones if z.dem_side > 0], default=0.0)
+    hi = min([z.b0 for z in scene.zones if z.dem_side < 0], default=scene.geometry.length)
+    return all(lo < a and b <= hi for a, b in regions)
 
 
 def inspect(scene: Scene) -> tuple[dict, object]:
@@ -250,7 +261,7 @@ def advise(name: str, overrides: list[str] | None = None, *, check: bool = False
         adv.lines.append(f"the coupling parameters of the coupled scene as given (regions.dem = auto would run the "
                          f"full {reg['model'].upper()}):")
     adv.lines.append(f"coupling parameters for {scene.name} (h_D = mean radius {_mm(scene.dem.mean_radius)}, "
-                     f"h_C = {_mm(scene.cnem.h)}, zone [{_mm(scene.bridge[0])}, {_mm(scene.bridge[1])}]):")
+                     f"h_C = {_mm(scene.cnem.h)}, zone {_zones_text(scene)}):")
     adv.lines += ["  " + s for s in lines]
     counts, coupler = inspect(scene)
     adv.counts = counts
