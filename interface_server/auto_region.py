@@ -36,7 +36,7 @@ from common.numerics import auto_region as ar
 
 log = logging.getLogger(__name__)
 
-RECORD_VERSION = "auto-region-3"   # bump when the pre-run or the record changes: part of the cache key
+RECORD_VERSION = "auto-region-4"   # bump when the pre-run or the record changes: part of the cache key
 
 
 @dataclass
@@ -160,6 +160,7 @@ class Choice:
     prerun: dict = field(default_factory=dict)
     nodes: dict = field(default_factory=dict)   # per-node x, peak (the criterion field)
     section: dict = field(default_factory=dict)  # per layer x, peak and first time >= 1 of the section mean
+    dem_end: float | None = None                 # m; None: the DEM reaches x = length
 
     def statement(self) -> str:
         pct = f"{100 * self.peak:.3g} %"
@@ -172,15 +173,24 @@ class Choice:
             return f"regions.dem = auto: DEM regions {regs}; " + "; ".join(self.notes)
         return (f"regions.dem = auto: the criterion ({self.kind}) peaks at {pct} of the strength at x = "
                 f"{self.peak_x * 1e3:.4g} mm; DEM regions {regs} (margin {self.margin * 1e3:.4g} mm: "
-                f"{self.margin_reason}); regions.dem_start = {self.dem_start * 1e3:.4g} mm, zone "
-                f"[{self.dem_start * 1e3:.4g}, {(self.dem_start + self.L_B) * 1e3:.4g}] mm"
+                f"{self.margin_reason}); {self.placement()}"
                 + ("; " + "; ".join(self.notes) if self.notes else ""))
+
+    def placement(self) -> str:
+        """``regions.dem_start = ... mm[, regions.dem_end = ... mm], zone(s) [...]`` of a coupled choice."""
+        a, b, L_B = self.dem_start, self.dem_end, self.L_B
+        zones = ([(a, a + L_B)] if a > 0 else []) + ([(b - L_B, b)] if b is not None else [])
+        return (f"regions.dem_start = {a * 1e3:.4g} mm" + (f", regions.dem_end = {b * 1e3:.4g} mm" if b is not None
+                                                             else "")
+                + (", zone " if len(zones) == 1 else ", zones ")
+                + ", ".join(f"[{z0 * 1e3:.4g}, {z1 * 1e3:.4g}] mm" for z0, z1 in zones))
 
     def overrides(self, record: str = "", face: str = "end") -> list[str]:
         """``--set`` lines of the choice; a full model keeps the struck face of the pre-run (``face``), so that
         the record's x and the run's agree."""
         if self.model == "coupled":
-            out = [f"regions.dem_start={self.dem_start!r}"]
+            out = [f"regions.dem_start={self.dem_start!r}"] + (
+                [f"regions.dem_end={self.dem_end!r}"] if self.dem_end is not None else [])
         else:
             out = [f"model={self.model}"] + ([f"load.face={face}"] if face != "end" else [])
         if record:
@@ -199,14 +209,14 @@ def variant(scene: Scene, overrides: list[str]) -> Scene:
     return build_scene(raw, text=dumps_toml(raw))
 
 
-def estimates(scene: Scene, dem_start: float | None) -> dict:
+def estimates(scene: Scene, dem_start: float | None, dem_end: float | None = None) -> dict:
     """The cost model's wall times (s) of the full DEM, the full CNEM and (``dem_start`` given) the coupled run
-    with the DEM from there (:func:`common.numerics.cost.estimate`)."""
+    with the DEM from there (to ``dem_end``, or to the end) (:func:`common.numerics.cost.estimate`)."""
     from common.numerics.cost import estimate
 
     out = {m: estimate(variant(scene, [f"model={m}"])).wall_s for m in ("dem", "cnem")}
-    out["coupled"] = (estimate(variant(scene, [f"regions.dem_start={dem_start!r}"])).wall_s
-                      if dem_start is not None else None)
+    at = [f"regions.dem_start={dem_start!r}"] + ([f"regions.dem_end={dem_end!r}"] if dem_end is not None else [])
+    out["coupled"] = estimate(variant(scene, at)).wall_s if dem_start is not None else None
     return out
 
 
@@ -222,7 +232,7 @@ def choose_from(pre: PreRun, scene: Scene) -> Choice:
     iv = ar.exceeding_intervals(xs, pk, thr)
     regions = ar.widen_and_merge(iv, mg, L, 2.0 * scene.coupling.L_B)
     lay = ar.layout(regions, L, scene.coupling.L_B, 2.0 * scene.cnem.h, scene.regions.dem_lead)
-    walls = estimates(scene, lay.dem_start)
+    walls = estimates(scene, lay.dem_start, lay.dem_end)
     if lay.model == "coupled":
         lay = ar.cheapest(lay, walls["coupled"], walls["dem"])
     k = int(np.argmax(pre.peak))
@@ -238,7 +248,7 @@ def choose_from(pre: PreRun, scene: Scene) -> Choice:
                   {"x": np.round(pre.x, 7).tolist(), "peak": [float(f"{v:.6g}") for v in pre.peak]},
                   {"x": pre.mean_x.tolist(), "peak": pre.mean_peak.tolist(),
                    "first": [None if math.isnan(v) else float(v) for v in pre.mean_first]}
-                  if pre.mean_x is not None else {})
+                  if pre.mean_x is not None else {}, lay.dem_end)
 
 
 def cache_dir() -> Path:
@@ -255,6 +265,7 @@ def _key(scene: Scene) -> str:
         raw.pop(sec, None)
     raw.get("regions", {}).pop("auto_record", None)
     raw.get("regions", {}).pop("dem_start", None)
+    raw.get("regions", {}).pop("dem_end", None)
     return hashlib.sha256((RECORD_VERSION + json.dumps(raw, sort_keys=True)).encode()).hexdigest()[:16]
 
 

@@ -30,12 +30,17 @@ def test_interval_margins_and_layout_by_hand():
     assert m0 == pytest.approx(5e-3) and "diameters" in why0
     regions = ar.widen_and_merge(iv, m, 0.1, min_gap=2 * 5e-3)
     assert regions == [pytest.approx((25e-3, 75e-3), abs=1e-12)]
-    # today's layout: one DEM region to the end, the zone (L_B = 5 mm) wholly below the region
+    # the layout: the DEM over the region only, a zone (L_B = 5 mm) wholly outside it on either side
     lay = ar.layout(regions, 0.1, 5e-3, min_cnem=2e-3)
-    assert lay.model == "coupled" and lay.dem_start == pytest.approx(20e-3)
-    assert lay.dem_span == pytest.approx((25e-3, 0.1))
-    assert lay.dem_fraction == pytest.approx(75 / 50)     # the end [75, 100] mm filled too, and said so
-    assert any("[75, 100] mm" in n for n in lay.notes)
+    assert lay.model == "coupled" and lay.dem_start == pytest.approx(20e-3) and lay.dem_end == pytest.approx(80e-3)
+    assert lay.dem_span == pytest.approx((25e-3, 75e-3))
+    assert lay.dem_fraction == pytest.approx(1.0)         # no particle where the criterion does not ask for one
+    # a region near the body's end: the DEM to the end there, one zone
+    end = ar.layout([(30e-3, 96e-3)], 0.1, 5e-3, min_cnem=2e-3)
+    assert end.dem_end is None and end.dem_span == pytest.approx((30e-3, 0.1)) and "x = length" in end.notes[0]
+    # two regions: one DEM region over both, the gap between them filled, and said so
+    two = ar.layout([(25e-3, 35e-3), (60e-3, 70e-3)], 0.1, 5e-3, min_cnem=2e-3)
+    assert two.dem_span == pytest.approx((25e-3, 70e-3)) and any("[35, 60] mm" in n for n in two.notes)
 
 
 def test_regions_merge_below_two_zones_and_clip():
@@ -60,6 +65,9 @@ def test_layout_without_dem_and_without_room():
     assert full.model == "dem" and full.dem_span == (0.0, 0.1) and "whole body is DEM" in full.notes[0]
     assert ar.layout([(7e-3, 0.1)], 0.1, 5e-3, 2e-3).dem_start == pytest.approx(2e-3)
     assert ar.layout([(7e-3, 0.1)], 0.1, 5e-3, 2e-3, dem_lead=3e-3).model == "dem"   # the lead must fit too
+    # no room below the region but room above it: the DEM from x = 0, one zone at its end
+    start = ar.layout([(6e-3, 50e-3)], 0.1, 5e-3, 2e-3)
+    assert start.model == "coupled" and start.dem_start == 0.0 and start.dem_end == pytest.approx(55e-3)
 
 
 def test_layers_grouped_along_x():

@@ -76,6 +76,7 @@ def region_metrics(run_dir, run: dict | None = None) -> dict:
     if rec is None:
         return {}
     out = {"auto_region_model": rec.get("model"), "auto_region_dem_start": rec.get("dem_start"),
+           "auto_region_dem_end": rec.get("dem_end"),
            "auto_region_peak": rec.get("peak"), "auto_region_peak_x": rec.get("peak_x"),
            "auto_region_threshold": rec.get("threshold"), "auto_regions": rec.get("regions"),
            "auto_region_margin": rec.get("margin"), "auto_region_notes": rec.get("notes")}
@@ -108,8 +109,10 @@ def plot_regions(run_dir, out_dir, out: list, title: str = "", run: dict | None 
         ax.axvspan(a * 1e3, b * 1e3, ymax=0.06, color="C3", alpha=0.8, lw=0,
                    label="DEM regions (with the margin)" if k == 0 else None)
     if rec.get("dem_start") is not None:
-        b0, b1 = rec["dem_start"], rec["dem_start"] + rec["L_B"]
-        ax.axvspan(b0 * 1e3, b1 * 1e3, color="C2", alpha=0.3, lw=0, label="bridging zone")
+        a, b, L_B = rec["dem_start"], rec.get("dem_end"), rec["L_B"]
+        zones = ([(a, a + L_B)] if a > 0 else []) + ([(b - L_B, b)] if b is not None else [])
+        for k, (b0, b1) in enumerate(zones):
+            ax.axvspan(b0 * 1e3, b1 * 1e3, color="C2", alpha=0.3, lw=0, label="bridging zone" if k == 0 else None)
     bx = _broken_x(run)
     if bx is not None and bx.size:
         ax.plot(bx * 1e3, np.full(bx.size, rec["threshold"]), "|", color="C4", ms=8, alpha=0.5,
@@ -117,7 +120,8 @@ def plot_regions(run_dir, out_dir, out: list, title: str = "", run: dict | None 
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("criterion / strength")
     ax.set_title(f"{title}\nregions.dem = auto: {rec.get('model')}"
-                 + (f", dem_start = {rec['dem_start'] * 1e3:.4g} mm" if rec.get("dem_start") is not None else ""),
+                 + (f", dem_start = {rec['dem_start'] * 1e3:.4g} mm" if rec.get("dem_start") is not None else "")
+                 + (f", dem_end = {rec['dem_end'] * 1e3:.4g} mm" if rec.get("dem_end") is not None else ""),
                  fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=7, framealpha=0.9)

@@ -30,9 +30,9 @@ stress with a local scatter the smoothed nodal stress does not have. At half the
 breaking below 69 % of it still lies in the region with a further factor 1.4 for that scatter.
 
 The bridging zones lie outside the regions (a crack must not enter one: ``coupling.on_crack_in_zone``).
-Today's coupling has one DEM region reaching the end x = length (``regions.dem_start``):
-:func:`layout` places it from the lowest region's start, minus the zone, to the end, and says
-what that costs over the regions themselves. Of the layouts that hold the regions, the coupled one
+:func:`layout` places one DEM region over the regions, from the lowest region's start minus a zone
+to the highest one's end plus a zone (``regions.dem_start``, ``regions.dem_end``: two zones, or one
+where the DEM reaches an end of the body), and says what that costs over the regions themselves. Of the layouts that hold the regions, the coupled one
 and the full DEM, :func:`cheapest` keeps the one the cost model estimates cheaper.
 """
 from __future__ import annotations
@@ -143,18 +143,22 @@ def widen_and_merge(intervals, widen: float, length: float, min_gap: float) -> l
 
 @dataclass(frozen=True)
 class Layout:
-    """The DEM placement for today's coupling (one DEM region reaching x = length).
+    """The DEM placement: one DEM region [dem_start, dem_end] over every region the criterion asks for.
 
     ``model``: ``cnem`` (nothing exceeds: no DEM), ``dem`` (the region leaves no room for a zone and a
-    pure CNEM part: the whole body) or ``coupled`` with ``dem_start`` (m, the zone [dem_start,
-    dem_start + L_B] wholly below the regions); ``dem_span`` the DEM's pure part [dem_start + L_B,
-    length]; ``regions`` the regions the criterion asks for; ``notes`` what the layout gave up."""
+    pure CNEM part at either end: the whole body) or ``coupled`` with ``dem_start`` (m; 0: the DEM
+    starts at the body's start) and ``dem_end`` (m; None: it reaches x = length), the zones
+    [dem_start, dem_start + L_B] and [dem_end - L_B, dem_end] wholly outside the regions; ``dem_span``
+    the DEM's pure part; ``regions`` the regions the criterion asks for; ``notes`` what the layout
+    gave up."""
 
     model: str
     dem_start: float | None
     dem_span: tuple[float, float] | None
     regions: list
     notes: list = field(default_factory=list)
+    dem_end: float | None = None
+    length: float | None = None  # the body's, m
 
     @property
     def dem_fraction(self) -> float | None:
@@ -166,26 +170,37 @@ class Layout:
 
 
 def layout(regions, length: float, L_B: float, min_cnem: float, dem_lead: float = 0.0) -> Layout:
-    """Place today's single DEM region [dem_start, length] over ``regions`` (m): the zone [dem_start,
-    dem_start + L_B] ends where the lowest region starts; a dem_start below ``min_cnem`` (the pure CNEM
-    part the coupling needs, 2 h_C) or ``dem_lead`` leaves no continuum: the whole body is DEM."""
+    """Place one DEM region over ``regions`` (m): a zone [dem_start, dem_start + L_B] ending where the lowest
+    region starts and a zone [dem_end - L_B, dem_end] starting where the highest ends (CNEM | DEM | CNEM). A
+    side without room for its zone, the pure CNEM part the coupling needs (``min_cnem``, 2 h_C) and
+    ``dem_lead`` takes the DEM to the body's end there (dem_start = 0, dem_end = None = length); both
+    sides without room: the whole body is DEM."""
     regions = sorted((float(a), float(b)) for a, b in regions)
     if not regions:
         return Layout("cnem", None, None, [], ["no part of the body exceeds the threshold: no DEM"])
     notes = []
-    lo = regions[0][0]
-    start = lo - L_B
-    if len(regions) > 1 or regions[-1][1] < length:
-        skipped = [(b, a2) for (_, b), (a2, _) in zip(regions, regions[1:] + [(length, length)]) if a2 > b]
+    lo, hi = regions[0][0], regions[-1][1]
+    room = max(min_cnem, dem_lead * (1 + 1e-9))
+    start, end = lo - L_B, hi + L_B
+    at_start, at_end = start < room, end > length - room
+    if len(regions) > 1:
+        skipped = [(b, a2) for (_, b), (a2, _) in zip(regions, regions[1:]) if a2 > b]
         if skipped:
-            notes.append("one DEM region to the end x = length (the coupling has one zone today): the particles also "
-                         "fill " + ", ".join(f"[{a * 1e3:.4g}, {b * 1e3:.4g}] mm" for a, b in skipped)
+            notes.append("one DEM region over all of them: the particles also fill "
+                         + ", ".join(f"[{a * 1e3:.4g}, {b * 1e3:.4g}] mm" for a, b in skipped)
                          + " that the criterion leaves to the continuum")
-    if start < max(min_cnem, dem_lead * (1 + 1e-9)):
-        notes.append(f"the region starts at {lo * 1e3:.4g} mm: a zone of {L_B * 1e3:.4g} mm and a pure CNEM part of "
-                     f"{min_cnem * 1e3:.4g} mm do not fit below it; the whole body is DEM")
-        return Layout("dem", None, (0.0, length), regions, notes)
-    return Layout("coupled", start, (start + L_B, length), regions, notes)
+    if at_start and at_end:
+        notes.append(f"the regions span [{lo * 1e3:.4g}, {hi * 1e3:.4g}] mm: a zone of {L_B * 1e3:.4g} mm and a pure "
+                     f"CNEM part of {min_cnem * 1e3:.4g} mm fit at neither end; the whole body is DEM")
+        return Layout("dem", None, (0.0, length), regions, notes, None, length)
+    if at_start and lo > 0:
+        notes.append(f"the DEM from x = 0: a zone and a pure CNEM part do not fit below {lo * 1e3:.4g} mm")
+    if at_end and hi < length:
+        notes.append(f"the DEM to x = length: a zone and a pure CNEM part do not fit above {hi * 1e3:.4g} mm")
+    dem_start = 0.0 if at_start else start
+    dem_end = None if at_end else end
+    span = (0.0 if at_start else start + L_B, length if at_end else end - L_B)
+    return Layout("coupled", dem_start, span, regions, notes, dem_end, length)
 
 
 def cheapest(lay: Layout, wall_coupled: float, wall_dem: float) -> Layout:
@@ -195,7 +210,7 @@ def cheapest(lay: Layout, wall_coupled: float, wall_dem: float) -> Layout:
     cheaper answer."""
     if lay.model != "coupled" or wall_coupled <= wall_dem:
         return lay
-    return Layout("dem", None, (0.0, lay.dem_span[1]), lay.regions, lay.notes + [
+    return Layout("dem", None, (0.0, lay.length if lay.length is not None else lay.dem_span[1]), lay.regions, lay.notes + [
         f"the coupled layout (regions.dem_start = {lay.dem_start * 1e3:.4g} mm) is estimated at {wall_coupled:.3g} s, "
         f"{wall_coupled / wall_dem:.3g} times the full DEM's {wall_dem:.3g} s (the continuum, the coupling and their "
         f"set-up cost more than the particles they spare): the full DEM"])

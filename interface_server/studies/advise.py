@@ -150,13 +150,16 @@ def advise_regions(scene: Scene) -> dict:
         out["wall_auto"] = w_dem
         L.append(f"  estimates: {costs}")
         return out
-    w_auto, e_auto = _wall(scene, [f"regions.dem_start={ch.dem_start!r}"])
-    out.update(wall_auto=w_auto, particles_auto=e_auto.particles, dem_start=ch.dem_start)
-    L.append(f"  regions.dem_start = {_mm(ch.dem_start)} (zone [{_mm(ch.dem_start)}, {_mm(ch.dem_start + ch.L_B)}]): "
+    at = [f"regions.dem_start={ch.dem_start!r}"] + ([f"regions.dem_end={ch.dem_end!r}"] if ch.dem_end is not None else [])
+    w_auto, e_auto = _wall(scene, at)
+    out.update(wall_auto=w_auto, particles_auto=e_auto.particles, dem_start=ch.dem_start, dem_end=ch.dem_end)
+    L.append(f"  {ch.placement()}: "
              f"{e_auto.particles:,} particles, ~{fd(w_auto)}: {_times(w_dem, w_auto)} the full DEM, "
              f"{w_auto / w_cnem:.3g} times the full CNEM (which cannot break)")
     L.append(f"  estimates: {costs}")
-    L.append(f"  scene lines: --set regions.dem=auto (or --set regions.dem_start=\"{ch.dem_start * 1e3:.4g} mm\")")
+    pins = f"--set regions.dem_start=\"{ch.dem_start * 1e3:.4g} mm\"" + (
+        f" --set regions.dem_end=\"{ch.dem_end * 1e3:.4g} mm\"" if ch.dem_end is not None else "")
+    L.append(f"  scene lines: --set regions.dem=auto (or {pins})")
     return out
 
 
@@ -250,7 +253,8 @@ def advise(name: str, overrides: list[str] | None = None, *, check: bool = False
     scene = _coupled_scene(name, overrides or [])
     reg = advise_regions(scene) if regions else None
     if reg and reg.get("dem_start") is not None and scene.regions.dem == "auto":
-        scene = _reload(scene, [f"regions.dem_start={reg['dem_start']!r}"])   # the coupling where the run puts it
+        scene = _reload(scene, [f"regions.dem_start={reg['dem_start']!r}"]    # the coupling where the run puts it
+                        + ([f"regions.dem_end={reg['dem_end']!r}"] if reg.get("dem_end") is not None else []))
     values, lines, warns = explain_rules(scene)
     adv = Advice(scene, values, warnings=warns, regions=reg)
     if reg:
