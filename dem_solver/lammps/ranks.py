@@ -43,7 +43,8 @@ def under_mpi() -> bool:
 
 
 def follow(engine) -> None:
-    """A rank > 0: run each call rank 0 broadcasts (``start``, ``predict``, ``correct``, ``pull``) until ``stop``."""
+    """A rank > 0: run each call rank 0 broadcasts (``start``, ``predict``, ``correct``, ``pull``, ``save``,
+    ``load``) until ``stop``."""
     comm = engine.comm
     while True:
         op, arg = comm.bcast(None, root=0)
