@@ -505,30 +505,38 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
 
     g, mat, dem = scene.geometry, scene.material, scene.dem
     L, D = g.length, g.diameter
-    x_lo, x_hi = scene.dem_extent
+    parts = scene.dem_extents
+    x_lo, x_hi = parts[0][0], parts[-1][1]
     tol = 1e-9 * L
     clamp_left = "left" in scene.bc.clamped and abs(x_lo) < tol
     clamp_right = "right" in scene.bc.clamped and abs(x_hi - L) < tol
-    ext_lo, ext_hi = (CLAMP_DEPTH * dem.mean_radius * c for c in (clamp_left, clamp_right))
-    domain = Cylinder(length=x_hi - x_lo + ext_lo + ext_hi, diameter=D, origin=(x_lo - ext_lo, 0.0, 0.0))
-    pk = pack(domain, mean_radius=dem.mean_radius, dispersion=dem.dispersion, seed=dem.seed,
-              bond_gap=dem.bond_gap, progress=progress)
-    x, radius, pairs = np.asarray(pk.positions, float), np.asarray(pk.radii, float), np.asarray(pk.bond_pairs, np.int64)
-    # rattlers (no bond, ~0.4 % of a packing) and small bonded clusters detached from the body would
-    # float free in a bonded DEM (a detached pair at a loaded end flies off): keep the largest component
-    keep = largest_bonded_component(x.shape[0], pairs)
-    if not keep.all():
-        new_index = np.cumsum(keep) - 1
-        n_free = int((np.bincount(pairs.ravel(), minlength=x.shape[0]) == 0).sum())
-        pairs = pairs[keep[pairs[:, 0]] & keep[pairs[:, 1]]]
-        x, radius, pairs = x[keep], radius[keep], new_index[pairs]
-        log.info("dropped %d particles outside the bonded body (%d of them unbonded)", int((~keep).sum()), n_free)
+    xs, rs, ps, volume = [], [], [], 0.0
+    for k, (p_lo, p_hi) in enumerate(parts):  # one packing per DEM region (several regions: several bodies)
+        c_lo, c_hi = clamp_left and k == 0, clamp_right and k == len(parts) - 1
+        ext_lo, ext_hi = (CLAMP_DEPTH * dem.mean_radius * c for c in (c_lo, c_hi))
+        domain = Cylinder(length=p_hi - p_lo + ext_lo + ext_hi, diameter=D, origin=(p_lo - ext_lo, 0.0, 0.0))
+        pk = pack(domain, mean_radius=dem.mean_radius, dispersion=dem.dispersion, seed=dem.seed + k,
+                  bond_gap=dem.bond_gap, progress=progress)
+        xp, rp = np.asarray(pk.positions, float), np.asarray(pk.radii, float)
+        pp = np.asarray(pk.bond_pairs, np.int64)
+        # rattlers (no bond, ~0.4 % of a packing) and small bonded clusters detached from the body would
+        # float free in a bonded DEM (a detached pair at a loaded end flies off): keep the largest component
+        keep = largest_bonded_component(xp.shape[0], pp)
+        if not keep.all():
+            new_index = np.cumsum(keep) - 1
+            n_free = int((np.bincount(pp.ravel(), minlength=xp.shape[0]) == 0).sum())
+            pp = pp[keep[pp[:, 0]] & keep[pp[:, 1]]]
+            xp, rp, pp = xp[keep], rp[keep], new_index[pp]
+            log.info("dropped %d particles outside the bonded body (%d of them unbonded)", int((~keep).sum()), n_free)
+        ps.append(pp + sum(len(a) for a in xs))
+        xs.append(xp), rs.append(rp)
+        volume += domain.volume
+    x, radius, pairs = np.concatenate(xs), np.concatenate(rs), np.concatenate(ps)
     if scene.model == "coupled":
         # the bonds of the bridge particles first, as one block: the split step's two bond passes
         # (predict / predict_rest) then stream two contiguous ranges instead of interleaved subsets
         first, rest = bonds_touching(pairs, _bridge_particles(scene, x), x.shape[0])
         pairs = pairs[np.concatenate([first, rest])]
-    volume = domain.volume
     lateral = 0.5 * D - np.hypot(x[:, 1], x[:, 2])
     if dem.mass == "inertia":
         density = inertia_matched_density(x, radius, lateral, mat.rho * volume, D)

@@ -12,8 +12,8 @@ from common.numerics.model1d import Model1D, build_model1d
 
 
 def build_chain(scene: Scene) -> Model1D:
-    """The DEM chain over the scene's DEM extent."""
-    x0, x1 = scene.dem_extent
-    n_cells = max(1, round((x1 - x0) / (2.0 * scene.dem.mean_radius)))
-    return build_model1d(scene, "dem", (x0, x1), n_cells, lumped_end_masses=False,
+    """The DEM chain over the scene's DEM extent (every part of several DEM regions, no spring between them)."""
+    parts = scene.dem_extents
+    n_cells = [max(1, round((x1 - x0) / (2.0 * scene.dem.mean_radius))) for x0, x1 in parts]
+    return build_model1d(scene, "dem", parts, n_cells, lumped_end_masses=False,
                          force_weighting=scene.coupling.force_weighting)

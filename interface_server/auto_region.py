@@ -161,6 +161,7 @@ class Choice:
     nodes: dict = field(default_factory=dict)   # per-node x, peak (the criterion field)
     section: dict = field(default_factory=dict)  # per layer x, peak and first time >= 1 of the section mean
     dem_end: float | None = None                 # m; None: the DEM reaches x = length
+    dem_regions: list = field(default_factory=list)  # several DEM regions [start, end], m ([] for one)
 
     def statement(self) -> str:
         pct = f"{100 * self.peak:.3g} %"
@@ -178,19 +179,26 @@ class Choice:
 
     def placement(self) -> str:
         """``regions.dem_start = ... mm[, regions.dem_end = ... mm], zone(s) [...]`` of a coupled choice."""
-        a, b, L_B = self.dem_start, self.dem_end, self.L_B
-        zones = ([(a, a + L_B)] if a > 0 else []) + ([(b - L_B, b)] if b is not None else [])
-        return (f"regions.dem_start = {a * 1e3:.4g} mm" + (f", regions.dem_end = {b * 1e3:.4g} mm" if b is not None
-                                                             else "")
-                + (", zone " if len(zones) == 1 else ", zones ")
-                + ", ".join(f"[{z0 * 1e3:.4g}, {z1 * 1e3:.4g}] mm" for z0, z1 in zones))
+        L_B, L = self.L_B, self.length()
+        regs = self.dem_regions or [[self.dem_start, L if self.dem_end is None else self.dem_end]]
+        zones = [z for a, b in regs for z in ([(a, a + L_B)] if a > 0 else []) + ([(b - L_B, b)] if b < L else [])]
+        zs = (", zone " if len(zones) == 1 else ", zones ") + ", ".join(f"[{z0 * 1e3:.4g}, {z1 * 1e3:.4g}] mm"
+                                                                        for z0, z1 in zones)
+        if self.dem_regions:
+            return "regions.dem_regions = " + ", ".join(f"[{a * 1e3:.4g}, {b * 1e3:.4g}] mm" for a, b in regs) + zs
+        b = self.dem_end
+        return (f"regions.dem_start = {self.dem_start * 1e3:.4g} mm"
+                + (f", regions.dem_end = {b * 1e3:.4g} mm" if b is not None else "") + zs)
+
+    def length(self) -> float:
+        """The body's length (the pre-run's profile ends there), m."""
+        return float(self.layers_x[-1]) if self.layers_x else float("inf")
 
     def overrides(self, record: str = "", face: str = "end") -> list[str]:
         """``--set`` lines of the choice; a full model keeps the struck face of the pre-run (``face``), so that
         the record's x and the run's agree."""
         if self.model == "coupled":
-            out = [f"regions.dem_start={self.dem_start!r}"] + (
-                [f"regions.dem_end={self.dem_end!r}"] if self.dem_end is not None else [])
+            out = placement_overrides(self.dem_start, self.dem_end, self.dem_regions)
         else:
             out = [f"model={self.model}"] + ([f"load.face={face}"] if face != "end" else [])
         if record:
@@ -209,14 +217,22 @@ def variant(scene: Scene, overrides: list[str]) -> Scene:
     return build_scene(raw, text=dumps_toml(raw))
 
 
-def estimates(scene: Scene, dem_start: float | None, dem_end: float | None = None) -> dict:
+def placement_overrides(dem_start: float, dem_end: float | None, dem_regions=()) -> list[str]:
+    """The ``--set`` lines of a DEM placement (SI numbers): one region from ``dem_start`` to ``dem_end`` (None:
+    to the end), or ``dem_regions`` when there are several."""
+    if dem_regions:
+        return ["regions.dem_regions=[" + ", ".join(f"[{a!r}, {b!r}]" for a, b in dem_regions) + "]"]
+    return [f"regions.dem_start={dem_start!r}"] + ([f"regions.dem_end={dem_end!r}"] if dem_end is not None else [])
+
+
+def estimates(scene: Scene, dem_start: float | None, dem_end: float | None = None, dem_regions=()) -> dict:
     """The cost model's wall times (s) of the full DEM, the full CNEM and (``dem_start`` given) the coupled run
-    with the DEM from there (to ``dem_end``, or to the end) (:func:`common.numerics.cost.estimate`)."""
+    with the DEM from there (to ``dem_end``, or to the end; or ``dem_regions``) (:func:`common.numerics.cost.estimate`)."""
     from common.numerics.cost import estimate
 
     out = {m: estimate(variant(scene, [f"model={m}"])).wall_s for m in ("dem", "cnem")}
-    at = [f"regions.dem_start={dem_start!r}"] + ([f"regions.dem_end={dem_end!r}"] if dem_end is not None else [])
-    out["coupled"] = estimate(variant(scene, at)).wall_s if dem_start is not None else None
+    at = placement_overrides(dem_start, dem_end, dem_regions) if dem_start is not None else None
+    out["coupled"] = estimate(variant(scene, at)).wall_s if at else None
     return out
 
 
@@ -232,7 +248,7 @@ def choose_from(pre: PreRun, scene: Scene) -> Choice:
     iv = ar.exceeding_intervals(xs, pk, thr)
     regions = ar.widen_and_merge(iv, mg, L, 2.0 * scene.coupling.L_B)
     lay = ar.layout(regions, L, scene.coupling.L_B, 2.0 * scene.cnem.h, scene.regions.dem_lead)
-    walls = estimates(scene, lay.dem_start, lay.dem_end)
+    walls = estimates(scene, lay.dem_start, lay.dem_end, lay.dem_regions)
     if lay.model == "coupled":
         lay = ar.cheapest(lay, walls["coupled"], walls["dem"])
     k = int(np.argmax(pre.peak))
@@ -248,7 +264,7 @@ def choose_from(pre: PreRun, scene: Scene) -> Choice:
                   {"x": np.round(pre.x, 7).tolist(), "peak": [float(f"{v:.6g}") for v in pre.peak]},
                   {"x": pre.mean_x.tolist(), "peak": pre.mean_peak.tolist(),
                    "first": [None if math.isnan(v) else float(v) for v in pre.mean_first]}
-                  if pre.mean_x is not None else {}, lay.dem_end)
+                  if pre.mean_x is not None else {}, lay.dem_end, [list(r) for r in lay.dem_regions])
 
 
 def cache_dir() -> Path:
@@ -266,6 +282,7 @@ def _key(scene: Scene) -> str:
     raw.get("regions", {}).pop("auto_record", None)
     raw.get("regions", {}).pop("dem_start", None)
     raw.get("regions", {}).pop("dem_end", None)
+    raw.get("regions", {}).pop("dem_regions", None)
     return hashlib.sha256((RECORD_VERSION + json.dumps(raw, sort_keys=True)).encode()).hexdigest()[:16]
 
 

@@ -38,9 +38,14 @@ def test_interval_margins_and_layout_by_hand():
     # a region near the body's end: the DEM to the end there, one zone
     end = ar.layout([(30e-3, 96e-3)], 0.1, 5e-3, min_cnem=2e-3)
     assert end.dem_end is None and end.dem_span == pytest.approx((30e-3, 0.1)) and "x = length" in end.notes[0]
-    # two regions: one DEM region over both, the gap between them filled, and said so
+    # two regions 25 mm apart (more than two zones and 2 mm of pure CNEM): two DEM regions, four zones
     two = ar.layout([(25e-3, 35e-3), (60e-3, 70e-3)], 0.1, 5e-3, min_cnem=2e-3)
-    assert two.dem_span == pytest.approx((25e-3, 70e-3)) and any("[35, 60] mm" in n for n in two.notes)
+    assert two.dem_regions == (pytest.approx((20e-3, 40e-3)), pytest.approx((55e-3, 75e-3)))
+    assert two.dem_fraction == pytest.approx(1.0) and not two.notes
+    # 10 mm apart (under 2 x 5 + 2 mm): one DEM region over both, the gap filled, and said so
+    close = ar.layout([(25e-3, 35e-3), (45e-3, 70e-3)], 0.1, 5e-3, min_cnem=2e-3)
+    assert not close.dem_regions and close.dem_span == pytest.approx((25e-3, 70e-3))
+    assert any("[35, 45] mm" in n for n in close.notes)
 
 
 def test_regions_merge_below_two_zones_and_clip():

@@ -223,3 +223,78 @@ def test_two_zones_3d_tension_energy_and_constraint():
     assert np.all(np.array(run.residual) < 1e-8)
     assert float(np.max(np.abs(E - E[0]))) < 0.01 * np.max(np.abs(W))
     assert np.max(np.abs(W)) > 0 and np.all(np.isfinite(run.series("cnem", "free_end/displacement")))
+
+
+# several DEM regions: CNEM [0, 44] | DEM [40, 84] | CNEM [80, 124] | DEM [120, 160] | CNEM [156, 200] mm
+SEVERAL = ["geometry.length=200mm", "outputs.checkpoints=[]", "load.width=3mm", "load.center=62mm",
+           'regions.dem_regions=[["40mm", "84mm"], ["120mm", "160mm"]]', "time.duration=14us"]
+
+
+def test_several_regions_layout_and_refusals():
+    s = load_scene("chain1d-reflection", SEVERAL)
+    assert [(round(z.b0 * 1e3, 6), round(z.b1 * 1e3, 6), z.dem_side) for z in s.zones] == [
+        (40, 44, 1), (80, 84, -1), (120, 124, 1), (156, 160, -1)]
+    assert s.dem_extents == ((0.04, 0.084), (0.12, 0.16))
+    assert [tuple(round(v * 1e3, 6) for v in p) for p in s.cnem_extents] == [(0, 44), (80, 124), (156, 200)]
+    for regions, field in ((
+            '[["40mm", "84mm"], ["84.5mm", "160mm"]]', "regions.dem_regions"),   # CNEM gap below 2 h_C
+            ('[["40mm", "84mm"], ["60mm", "160mm"]]', "regions.dem_regions"),  # overlapping
+            ('[["40mm", "84mm"], ["120mm", "210mm"]]', "regions.dem_regions"),  # beyond the body
+            ('[["40mm"]]', "regions.dem_regions[0]")):
+        with pytest.raises((SceneError, SceneErrors)) as exc:
+            load_scene("chain1d-reflection", SEVERAL[:-2] + [f"regions.dem_regions={regions}"])
+        assert field in str(exc.value), (regions, str(exc.value))
+
+
+def test_several_regions_1d_packet_and_counts():
+    """A packet from the first DEM region through the CNEM between the regions into the second: every zone's
+    constraint holds, the energy balance is the one-zone layout's, and the cost model counts the particles,
+    nodes and mediator nodes the engines build."""
+    from common.numerics import cost
+
+    scene = load_scene("chain1d-reflection", SEVERAL + ["load.direction=1"])
+    eng = build_engines(scene)
+    assert eng["dem"].n_dofs == cost.particle_count(scene) and eng["cnem"].n_dofs == cost.cnem_node_count(scene)
+    run = run_local(scene, eng, record_every=100)
+    assert len(run.coupler.couplers) == 4 and run.coupler.n_mediator == cost.mediator_node_count(scene)
+    assert max(run.residual) < 1e-12   # m/s, against packet velocities ~0.1 m/s
+    E = run.total_energy()
+    # four crossings' worth of the chain's and bar's mismatch: within the single zone's 1.1e-3 per crossing
+    assert abs(E[-1] - E[0]) < 4 * 1.2e-3 * E[0]
+    # at 14 us the packet (62 mm + c t = 142 mm) is in the second region's pure part [124, 156] mm: its kinetic
+    # energy, half of the packet's, is there (0.3: room for the share still in flight through the zones)
+    x = eng["dem"].sys.x
+    ke = eng["dem"].sys.kinetic_per_node()
+    assert ke[(x > 0.124) & (x < 0.156)].sum() > 0.3 * E[0]
+
+
+def test_several_regions_3d_uniform_velocity():
+    """Two DEM regions in a 150 mm beam (four zones, three CNEM parts): a uniform velocity stays uniform and
+    every zone's residual is round-off."""
+    scene = load_scene("validation-tension", BEAM3D[:5] + [
+        "geometry.length=150mm", 'regions.dem_regions=[["30mm", "70mm"], ["100mm", "130mm"]]', "coupling.L_B=10mm",
+        "coupling.h_B=5mm", "regions.dem_lead=0", "load.kind=velocity", "load.magnitude=1 m/s", "bc.clamped=[]"])
+    e = build_engines(scene)
+    run = run_local(scene, e, n_steps=50)
+    assert len(run.coupler.couplers) == 4 and len(scene.cnem_extents) == 3
+    assert max(run.residual) < 1e-12
+    # 1e-9: 50 steps' round-off over 385 particles and 540 nodes (measured 3.8e-10)
+    assert max(np.ptp(e["dem"].state.v[:, 0]), np.ptp(e["cnem"].v[:, 0])) < 1e-9
+
+
+def test_automatic_layout_gives_valid_scene_lines():
+    """regions.dem = auto's layout of two regions far apart: two DEM regions, whose --set lines build a scene
+    with four zones and the DEM where the layout put it."""
+    import common.numerics.auto_region as ar
+    from interface_server.auto_region import placement_overrides
+
+    sets = ["model=coupled", "cnem.h=2.5mm", "coupling.L_B=5mm", "coupling.h_B=2.5mm"]
+    base = load_scene("validation-tension", sets)
+    lay = ar.layout([(25e-3, 35e-3), (60e-3, 70e-3)], 0.1, 5e-3, 2 * base.cnem.h, base.regions.dem_lead)
+    assert len(lay.dem_regions) == 2
+    scene = load_scene("validation-tension", sets + placement_overrides(lay.dem_start, lay.dem_end, lay.dem_regions))
+    assert len(scene.zones) == 4
+    np.testing.assert_allclose(scene.dem_regions, lay.dem_regions, rtol=0, atol=1e-15)
+    one = ar.layout([(25e-3, 75e-3)], 0.1, 5e-3, 2 * base.cnem.h, base.regions.dem_lead)
+    scene1 = load_scene("validation-tension", sets + placement_overrides(one.dem_start, one.dem_end, one.dem_regions))
+    assert scene1.dem_regions == (pytest.approx((20e-3, 80e-3)),) and len(scene1.zones) == 2

@@ -628,8 +628,7 @@ def run_attributes(scene: Scene, run_id: str, wall: float, failed: Child | None)
     if scene.model == "coupled":
         if scene.load.kind == "packet":
             x0 = packet_parameters(scene)[1]
-            d0, d1 = scene.dem_region
-            source = "dem" if d0 < x0 < d1 else "cnem"
+            source = "dem" if any(d0 < x0 < d1 for d0, d1 in scene.dem_regions) else "cnem"
         else:
             source = "dem"  # the free end loaded is the DEM's
         attrs["source_side"] = source

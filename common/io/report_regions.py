@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import shutil
 from pathlib import Path
 
@@ -109,8 +110,9 @@ def plot_regions(run_dir, out_dir, out: list, title: str = "", run: dict | None 
         ax.axvspan(a * 1e3, b * 1e3, ymax=0.06, color="C3", alpha=0.8, lw=0,
                    label="DEM regions (with the margin)" if k == 0 else None)
     if rec.get("dem_start") is not None:
-        a, b, L_B = rec["dem_start"], rec.get("dem_end"), rec["L_B"]
-        zones = ([(a, a + L_B)] if a > 0 else []) + ([(b - L_B, b)] if b is not None else [])
+        L_B, L = rec["L_B"], float(rec["layers_x"][-1]) if rec.get("layers_x") else math.inf
+        regs = rec.get("dem_regions") or [[rec["dem_start"], L if rec.get("dem_end") is None else rec["dem_end"]]]
+        zones = [z for a, b in regs for z in ([(a, a + L_B)] if a > 0 else []) + ([(b - L_B, b)] if b < L else [])]
         for k, (b0, b1) in enumerate(zones):
             ax.axvspan(b0 * 1e3, b1 * 1e3, color="C2", alpha=0.3, lw=0, label="bridging zone" if k == 0 else None)
     bx = _broken_x(run)

@@ -61,6 +61,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "cnem": {"h": ("length", ">0"), "stabilisation": ("dimensionless", "[0,1]"),
              "mass": ("choice:inertia,lumped", "")},
     "regions": {"dem_start": ("length", ">=0"), "dem_lead": ("length|auto", ">=0"), "dem_end": ("length|auto", ">0"),
+                "dem_regions": ("list", ""),
                 "dem": ("choice:given,auto", ""), "auto_threshold": ("dimensionless", "(0,1]"),
                 "auto_record": ("str", "")},
     "coupling": {"weight": ("choice:" + ",".join(WEIGHTS), ""), "alpha": ("dimensionless", "(0,1)"),
@@ -233,6 +234,40 @@ def _top_level(raw: dict, errs: _Errors) -> tuple[str, str, str, int]:
     return name, description, model, dim
 
 
+def _dem_regions(items: object, errs: _Errors) -> tuple[tuple[float, float], ...]:
+    """``regions.dem_regions = [["20 mm", "40 mm"], ["60 mm", "80 mm"]]``: several DEM regions, SI, in order."""
+    rule = 'a list of [start, end] pairs of lengths, e.g. [["20 mm", "40 mm"], ["60 mm", "80 mm"]]'
+    if not isinstance(items, list) or not 1 <= len(items) <= 64:
+        errs.append(SceneError("regions.dem_regions", items, rule + " (1 to 64 of them)"))
+        return ()
+    out = []
+    for i, it in enumerate(items):
+        if not isinstance(it, list) or len(it) != 2:
+            errs.append(SceneError(f"regions.dem_regions[{i}]", it, rule))
+            return ()
+        fname, pair = f"regions.dem_regions[{i}]", []
+        for v in it:
+            try:
+                q = parse_quantity(v, "length", field=fname)
+                _check_range(fname, v, q, ">=0")
+                _check_magnitude(fname, v, q)
+            except UnitError as exc:
+                errs.append(SceneError(fname, it, str(exc)))
+                return ()
+            except SceneError as exc:
+                errs.append(exc)
+                return ()
+            pair.append(q)
+        if not pair[0] < pair[1]:
+            errs.append(SceneError(f"regions.dem_regions[{i}]", it, "start < end"))
+            return ()
+        if out and pair[0] <= out[-1][1]:
+            errs.append(SceneError(f"regions.dem_regions[{i}]", it, "after the previous region, not overlapping it"))
+            return ()
+        out.append((float(pair[0]), float(pair[1])))
+    return tuple(out)
+
+
 def _checkpoints(items: object, errs: _Errors) -> tuple[CheckPoint, ...]:
     if not isinstance(items, (list, tuple)):
         errs.append(SceneError("outputs.checkpoints", items, "a list of tables {name = \"...\", model = \"dem\"|\"cnem\", "
@@ -324,6 +359,8 @@ def build_scene(raw: dict, text: str = "") -> Scene:
         clamped = BC.clamped
     conv["bc"]["clamped"] = tuple(clamped)
     conv["outputs"]["checkpoints"] = _checkpoints(conv["outputs"].get("checkpoints", []), errs)
+    if "dem_regions" in conv["regions"]:
+        conv["regions"]["dem_regions"] = _dem_regions(conv["regions"]["dem_regions"], errs)
 
     if conv["check"].get("plausibility", Check.plausibility):
         from common.io.plausibility import check_fields
@@ -468,7 +505,7 @@ def _check_consistency(s: Scene) -> None:
     if s.time.dt is not None and s.time.dt > s.time.duration:
         errs.append(SceneError("time.dt", s.time.dt, f"<= time.duration = {s.time.duration:g} s"))
     for cp in s.outputs.checkpoints:
-        exts = ([s.dem_extent] if s.dem_extent else []) if cp.model == "dem" else list(s.cnem_extents)
+        exts = list(s.dem_extents) if cp.model == "dem" else list(s.cnem_extents)
         if exts and not any(e[0] <= cp.x <= e[1] for e in exts):
             errs.append(SceneError(f"outputs.checkpoints.{cp.name}.x", cp.x, f"inside the {cp.model} extent "
                                    + " or ".join(f"[{e[0]:g}, {e[1]:g}] m" for e in exts)))
@@ -476,29 +513,57 @@ def _check_consistency(s: Scene) -> None:
 
 
 def _check_zones(s: Scene, errs: _Errors, r: float) -> None:
-    """A coupled scene's DEM region and bridging zones: each zone inside the body with a pure CNEM part of
-    2 h_C beside it, both models having dofs in it, a pure DEM part between zones."""
-    L = s.geometry.length
-    (a, b), L_B = s.dem_region, s.coupling.L_B
+    """A coupled scene's DEM regions and bridging zones: each zone inside the body with a pure CNEM part of
+    2 h_C beside it, both models having dofs in it, a pure DEM part between a region's zones, the leads
+    clear of each other."""
+    L, L_B, h_C, lead = s.geometry.length, s.coupling.L_B, s.cnem.h, s.regions.dem_lead
     lb, hb = (f"auto = {v:g} m (paper 4.3 rule; set it by hand)" if k in s.coupling.auto else v
               for k, v in (("L_B", L_B), ("h_B", s.coupling.h_B)))
-    if s.regions.dem_end is not None and not a < b <= L:
-        errs.append(SceneError("regions.dem_end", b, f"in (dem_start = {a:g} m, length = {L:g} m]"))
-        return
-    if not a < L:
-        errs.append(SceneError("regions.dem_start", a, f"inside (0, length = {L:g} m)"))
-        return
-    if a <= 0 and b >= L:
-        errs.append(SceneError("regions.dem_start", a, f"inside (0, length = {L:g} m), or 0 with regions.dem_end "
+    several = bool(s.regions.dem_regions)
+    regs = s.dem_regions
+    if several:   # the regions' own fields: the start / end checks below name them
+        where = "regions.dem_regions"
+        start_f = end_f = where
+        if regs[-1][1] > L:
+            errs.append(SceneError(where, [list(x) for x in regs], f"inside [0, length = {L:g} m]"))
+            return
+    else:
+        start_f, end_f = "regions.dem_start", "regions.dem_end"
+        a, b = regs[0]
+        if s.regions.dem_end is not None and not a < b <= L:
+            errs.append(SceneError("regions.dem_end", b, f"in (dem_start = {a:g} m, length = {L:g} m]"))
+            return
+        if not a < L:
+            errs.append(SceneError("regions.dem_start", a, f"inside (0, length = {L:g} m)"))
+            return
+    if regs[0][0] <= 0 and regs[-1][1] >= L and len(regs) == 1:
+        errs.append(SceneError(start_f, regs[0][0], f"inside (0, length = {L:g} m), or 0 with regions.dem_end "
                                "below the length (a DEM at the body's start)"))
         return
-    pure_dem = (b - a) - L_B * len(s.zones)
-    if pure_dem < 2 * r:
-        errs.append(SceneError("coupling.L_B", lb, (f"leaves no pure DEM part in [{a:g}, {b:g}] m ({len(s.zones)} "
-                               f"zone(s) of L_B); make it smaller" + (" or the DEM region longer"
-                                                                       if len(s.zones) > 1 else ""))))
-    if s.coupling.L_B < 2 * max(r, s.cnem.h):
-        errs.append(SceneError("coupling.L_B", lb, f">= 2 max(particle spacing, h_C) = {2 * max(r, s.cnem.h):g} m "
+    for a, b in regs:
+        n_z = (a > 0) + (b < L)
+        if (b - a) - L_B * n_z < 2 * r:
+            errs.append(SceneError("coupling.L_B", lb, (f"leaves no pure DEM part in [{a:g}, {b:g}] m ({n_z} "
+                                   f"zone(s) of L_B); make it smaller" + (" or the DEM region longer"
+                                                                           if n_z > 1 else ""))))
+        if 0 < a < 2 * h_C:
+            errs.append(SceneError(start_f, a, f">= 2 h_C = {2 * h_C:g} m (a pure CNEM part)"))
+        if b < L and L - b < 2 * h_C:
+            errs.append(SceneError(end_f, b, f"<= length - 2 h_C = {L - 2 * h_C:g} m (a pure CNEM part)"))
+        if a > 0 and lead >= a:
+            errs.append(SceneError("regions.dem_lead", lead, f"below dem_start = {a:g} m (the DEM's start)"))
+        if b < L and lead >= L - b:
+            errs.append(SceneError("regions.dem_lead", lead, f"below length - the DEM's end = {L - b:g} m"))
+    for (_, b), (a2, _) in zip(regs, regs[1:]):   # a CNEM part between two regions
+        if a2 - b < 2 * h_C:
+            errs.append(SceneError("regions.dem_regions", [list(x) for x in regs],
+                                   f"regions {2 * h_C:g} m (2 h_C, a pure CNEM part) apart at least: [{b:g}, {a2:g}] m "
+                                   "lies between two"))
+        if 2 * lead >= a2 - b:
+            errs.append(SceneError("regions.dem_lead", lead, f"below half the gap [{b:g}, {a2:g}] m between two DEM "
+                                   "regions (their packings must not meet)"))
+    if s.coupling.L_B < 2 * max(r, h_C):
+        errs.append(SceneError("coupling.L_B", lb, f">= 2 max(particle spacing, h_C) = {2 * max(r, h_C):g} m "
                                "so both models have dofs in it"))
     if s.coupling.h_B > s.coupling.L_B / 2:
         errs.append(SceneError("coupling.h_B", hb, f"<= L_B/2 = {s.coupling.L_B / 2:g} m (two mediator cells "
@@ -506,16 +571,6 @@ def _check_zones(s: Scene, errs: _Errors, r: float) -> None:
     if s.dim == 1 and s.coupling.h_B < r * (1 - 1e-9):
         errs.append(SceneError("coupling.h_B", hb, f">= the chain's spacing 2 dem.mean_radius = {r:g} m in 1D "
                                "(a finer mediator has more nodes than the particles it couples: A is singular)"))
-    lead = s.regions.dem_lead
-    if a > 0 and lead >= a:
-        errs.append(SceneError("regions.dem_lead", lead, f"below dem_start = {a:g} m"))
-    if b < L and lead >= L - b:
-        errs.append(SceneError("regions.dem_lead", lead, f"below length - dem_end = {L - b:g} m"))
-    if 0 < a < 2 * s.cnem.h:
-        errs.append(SceneError("regions.dem_start", a, f">= 2 h_C = {2 * s.cnem.h:g} m (a pure CNEM part)"))
-    if b < L and L - b < 2 * s.cnem.h:
-        errs.append(SceneError("regions.dem_end", b, f"<= length - 2 h_C = {L - 2 * s.cnem.h:g} m (a pure CNEM "
-                               "part)"))
 
 
 def _check_packet(s: Scene, errs: _Errors) -> None:

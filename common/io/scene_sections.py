@@ -131,7 +131,9 @@ class Regions:
     inside the body, [dem_start, dem_end], has a second bridging zone [dem_end - L_B, dem_end] and
     a second CNEM part [dem_end - L_B, length] (CNEM | DEM | CNEM); ``dem_start = 0`` with such an
     end puts the DEM at the body's start (DEM | CNEM, one zone). The DEM is packed ``dem_lead``
-    beyond each zone.
+    beyond each zone. ``dem_regions`` ([[start, end], ...], in order, apart): several DEM regions
+    in place of [dem_start, dem_end], each with its zones, the CNEM in the parts between them
+    (CNEM | DEM | CNEM | DEM | CNEM); one DEM process holds them all, each its own packing.
 
     ``dem_lead`` (coupled): the DEM packing starts that far before the zone, so that particle
     centres reach the zone's face x = dem_start (a packing's centres stop ~R inside its own end
@@ -152,6 +154,7 @@ class Regions:
     dem_start: float = 0.01  # m
     dem_lead: float = 0.0  # m
     dem_end: float | None = None  # m; None: the body's end
+    dem_regions: tuple[tuple[float, float], ...] = ()  # m; several DEM regions (over dem_start, dem_end)
     dem: str = "given"
     auto_threshold: float = 0.5
     auto_record: str = ""
@@ -327,24 +330,36 @@ class Scene:
     # ---- derived extents (m)
     @property
     def dem_region(self) -> tuple[float, float]:
-        """[start, end] of the DEM region along x (coupled model), zones included, m."""
+        """[start, end] of the DEM region along x (coupled model), zones included, m; ValueError with several
+        (:attr:`dem_regions`)."""
+        regs = self.dem_regions
+        if len(regs) > 1:
+            raise ValueError(f"the scene has {len(regs)} DEM regions; this part of bdcouple knows one")
+        return regs[0]
+
+    @property
+    def dem_regions(self) -> tuple[tuple[float, float], ...]:
+        """Every DEM region [start, end] along x (coupled model), zones included, in order, m."""
+        if self.regions.dem_regions:
+            return tuple(self.regions.dem_regions)
         end = self.regions.dem_end
-        return (self.regions.dem_start, self.geometry.length if end is None else end)
+        return ((self.regions.dem_start, self.geometry.length if end is None else end),)
 
     @property
     def zones(self) -> tuple:
-        """The bridging zones (:class:`common.numerics.weights.Zone`), increasing along x: one at the DEM
-        region's start when it starts inside the body (DEM beyond it), one at its end when it ends inside
-        the body (DEM before it). For a reference run (``dem``, ``cnem``): where the coupled scene's are
-        (its check points and packet are placed by them)."""
+        """The bridging zones (:class:`common.numerics.weights.Zone`), increasing along x: one at each DEM
+        region's start inside the body (DEM beyond it), one at each end inside the body (DEM before it).
+        For a reference run (``dem``, ``cnem``): where the coupled scene's are (its check points and packet
+        are placed by them)."""
         from common.numerics.weights import Zone
 
-        (a, b), L_B, L = self.dem_region, self.coupling.L_B, self.geometry.length
+        L_B, L = self.coupling.L_B, self.geometry.length
         out = []
-        if a > 0:
-            out.append(Zone(a, a + L_B, 1))
-        if b < L:
-            out.append(Zone(b - L_B, b, -1))
+        for a, b in self.dem_regions:
+            if a > 0:
+                out.append(Zone(a, a + L_B, 1))
+            if b < L:
+                out.append(Zone(b - L_B, b, -1))
         return tuple(out)
 
     @property
@@ -360,25 +375,43 @@ class Scene:
                          "here")
 
     @property
-    def dem_extent(self) -> tuple[float, float] | None:
-        """[x0, x1] of the DEM, or None when the model has no DEM."""
+    def dem_extents(self) -> tuple[tuple[float, float], ...]:
+        """The DEM's parts [x0, x1] (packed ``dem_lead`` beyond each zone), () without a DEM, m."""
         if self.model == "cnem":
-            return None
+            return ()
+        L = self.geometry.length
         if self.model == "dem":
-            return (0.0, self.geometry.length)
-        (a, b), lead, L = self.dem_region, self.regions.dem_lead, self.geometry.length
-        return (a - lead if a > 0 else 0.0, b + lead if b < L else L)
+            return ((0.0, L),)
+        lead = self.regions.dem_lead
+        return tuple((a - lead if a > 0 else 0.0, b + lead if b < L else L) for a, b in self.dem_regions)
+
+    @property
+    def dem_extent(self) -> tuple[float, float] | None:
+        """[x0, x1] of a DEM in one part, or None when the model has no DEM; ValueError for several parts
+        (:attr:`dem_extents`)."""
+        parts = self.dem_extents
+        if not parts:
+            return None
+        if len(parts) > 1:
+            raise ValueError(f"the DEM has {len(parts)} parts here ({parts}); this part of bdcouple knows one")
+        return parts[0]
 
     @property
     def cnem_extents(self) -> tuple[tuple[float, float], ...]:
-        """The CNEM's parts [x0, x1] along x: (), one, or two (CNEM | DEM | CNEM), m."""
+        """The CNEM's parts [x0, x1] along x: (), one, or several (between and beside the DEM regions), m."""
         if self.model == "dem":
             return ()
         L = self.geometry.length
         if self.model == "cnem":
             return ((0.0, L),)
-        (a, b), L_B = self.dem_region, self.coupling.L_B
-        return tuple(p for p, on in (((0.0, a + L_B), a > 0), ((b - L_B, L), b < L)) if on)
+        L_B, out, prev = self.coupling.L_B, [], None   # prev: the end of the DEM region before, None: none
+        for a, b in self.dem_regions:
+            if a > 0:
+                out.append((0.0 if prev is None else prev - L_B, a + L_B))
+            prev = b
+        if prev < L:
+            out.append((prev - L_B, L))
+        return tuple(out)
 
     @property
     def cnem_extent(self) -> tuple[float, float] | None:

@@ -159,6 +159,9 @@ class Layout:
     notes: list = field(default_factory=list)
     dem_end: float | None = None
     length: float | None = None  # the body's, m
+    dem_regions: tuple = ()      # several DEM regions [start, end] (zones included), m; () for one
+    spans: tuple = ()            # the pure DEM part of each DEM region, m
+
 
     @property
     def dem_fraction(self) -> float | None:
@@ -166,30 +169,37 @@ class Layout:
         need = sum(b - a for a, b in self.regions)
         if not need or self.dem_span is None:
             return None
-        return (self.dem_span[1] - self.dem_span[0]) / need
+        spans = self.spans or (self.dem_span,)
+        return sum(b - a for a, b in spans) / need
 
 
 def layout(regions, length: float, L_B: float, min_cnem: float, dem_lead: float = 0.0) -> Layout:
-    """Place one DEM region over ``regions`` (m): a zone [dem_start, dem_start + L_B] ending where the lowest
-    region starts and a zone [dem_end - L_B, dem_end] starting where the highest ends (CNEM | DEM | CNEM). A
-    side without room for its zone, the pure CNEM part the coupling needs (``min_cnem``, 2 h_C) and
-    ``dem_lead`` takes the DEM to the body's end there (dem_start = 0, dem_end = None = length); both
-    sides without room: the whole body is DEM."""
+    """Place DEM regions over ``regions`` (m): each group of regions gets one DEM region, a zone
+    [start, start + L_B] ending where its lowest region starts and a zone [end - L_B, end] starting where
+    its highest ends (CNEM | DEM | CNEM); regions closer than two zones and a pure CNEM part of
+    ``min_cnem`` (2 h_C; twice ``dem_lead`` if more) share one DEM region, the gap filled. An end of the
+    body without room for a zone, ``min_cnem`` and ``dem_lead`` takes the DEM to that end (dem_start = 0,
+    dem_end = None = length); a single group without room at either end: the whole body is DEM."""
     regions = sorted((float(a), float(b)) for a, b in regions)
     if not regions:
         return Layout("cnem", None, None, [], ["no part of the body exceeds the threshold: no DEM"])
     notes = []
-    lo, hi = regions[0][0], regions[-1][1]
     room = max(min_cnem, dem_lead * (1 + 1e-9))
-    start, end = lo - L_B, hi + L_B
-    at_start, at_end = start < room, end > length - room
-    if len(regions) > 1:
-        skipped = [(b, a2) for (_, b), (a2, _) in zip(regions, regions[1:]) if a2 > b]
-        if skipped:
-            notes.append("one DEM region over all of them: the particles also fill "
-                         + ", ".join(f"[{a * 1e3:.4g}, {b * 1e3:.4g}] mm" for a, b in skipped)
-                         + " that the criterion leaves to the continuum")
-    if at_start and at_end:
+    apart = 2.0 * L_B + max(min_cnem, 2.0 * dem_lead * (1 + 1e-9))   # two zones and a pure CNEM part between
+    groups = [[regions[0]]]
+    for r in regions[1:]:
+        if r[0] - groups[-1][-1][1] >= apart:
+            groups.append([r])
+        else:
+            groups[-1].append(r)
+    skipped = [(b, a2) for g in groups for (_, b), (a2, _) in zip(g, g[1:]) if a2 > b]
+    if skipped:
+        notes.append("regions closer than two zones and a pure CNEM part share a DEM region: the particles also "
+                     "fill " + ", ".join(f"[{a * 1e3:.4g}, {b * 1e3:.4g}] mm" for a, b in skipped)
+                     + " that the criterion leaves to the continuum")
+    lo, hi = groups[0][0][0], groups[-1][-1][1]
+    at_start, at_end = lo - L_B < room, hi + L_B > length - room
+    if at_start and at_end and len(groups) == 1:
         notes.append(f"the regions span [{lo * 1e3:.4g}, {hi * 1e3:.4g}] mm: a zone of {L_B * 1e3:.4g} mm and a pure "
                      f"CNEM part of {min_cnem * 1e3:.4g} mm fit at neither end; the whole body is DEM")
         return Layout("dem", None, (0.0, length), regions, notes, None, length)
@@ -197,10 +207,16 @@ def layout(regions, length: float, L_B: float, min_cnem: float, dem_lead: float 
         notes.append(f"the DEM from x = 0: a zone and a pure CNEM part do not fit below {lo * 1e3:.4g} mm")
     if at_end and hi < length:
         notes.append(f"the DEM to x = length: a zone and a pure CNEM part do not fit above {hi * 1e3:.4g} mm")
-    dem_start = 0.0 if at_start else start
-    dem_end = None if at_end else end
-    span = (0.0 if at_start else start + L_B, length if at_end else end - L_B)
-    return Layout("coupled", dem_start, span, regions, notes, dem_end, length)
+    dem = []
+    for k, g in enumerate(groups):
+        a = 0.0 if (k == 0 and at_start) else g[0][0] - L_B
+        b = length if (k == len(groups) - 1 and at_end) else g[-1][1] + L_B
+        dem.append((a, b))
+    spans = [(a + L_B if a > 0 else 0.0, b - L_B if b < length else length) for a, b in dem]
+    span = (spans[0][0], spans[-1][1]) if len(spans) == 1 else None
+    return Layout("coupled", dem[0][0], span if span else (spans[0][0], spans[-1][1]), regions, notes,
+                  None if dem[-1][1] >= length else dem[-1][1], length,
+                  tuple(dem) if len(dem) > 1 else (), tuple(spans))
 
 
 def cheapest(lay: Layout, wall_coupled: float, wall_dem: float) -> Layout:

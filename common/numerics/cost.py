@@ -99,19 +99,21 @@ def _layers(length: float, h: float, rule: str = "round") -> int:
 
 def particle_count(scene) -> int:
     """DEM particles (0 without a DEM)."""
-    ext = scene.dem_extent
-    if ext is None:
-        return 0
-    R = scene.dem.mean_radius
-    length = ext[1] - ext[0]
-    if scene.dim == 1:
-        return int(round(length / (2.0 * R))) + 1
-    L = scene.geometry.length
-    tol = 1e-9 * L
-    clamps = ("left" in scene.bc.clamped and abs(ext[0]) < tol) + ("right" in scene.bc.clamped and abs(ext[1] - L) < tol)
-    volume = math.pi * scene.geometry.diameter**2 / 4.0 * (length + CLAMP_DEPTH_RADII * R * clamps)
-    d = scene.dem.dispersion
-    return int(round(PACKING_COMPACTNESS * volume / (4.0 / 3.0 * math.pi * R**3 * (1.0 + d * d))))
+    total = 0
+    for ext in scene.dem_extents:  # one part, or one per DEM region
+        R = scene.dem.mean_radius
+        length = ext[1] - ext[0]
+        if scene.dim == 1:
+            total += int(round(length / (2.0 * R))) + 1
+            continue
+        L = scene.geometry.length
+        tol = 1e-9 * L
+        clamps = (("left" in scene.bc.clamped and abs(ext[0]) < tol)
+                  + ("right" in scene.bc.clamped and abs(ext[1] - L) < tol))
+        volume = math.pi * scene.geometry.diameter**2 / 4.0 * (length + CLAMP_DEPTH_RADII * R * clamps)
+        d = scene.dem.dispersion
+        total += int(round(PACKING_COMPACTNESS * volume / (4.0 / 3.0 * math.pi * R**3 * (1.0 + d * d))))
+    return total
 
 
 def cnem_node_count(scene) -> int:
@@ -148,8 +150,8 @@ def bridge_dof_count(scene, particles: int | None = None) -> int:
         return 0
     R = scene.dem.mean_radius
     n_p = particle_count(scene) if particles is None else particles
-    x0, x1 = scene.dem_extent
-    dem_len = (x1 - x0) + (CLAMP_DEPTH_RADII * R if scene.dim == 3 and "right" in scene.bc.clamped else 0.0)
+    dem_len = (sum(x1 - x0 for x0, x1 in scene.dem_extents)
+               + (CLAMP_DEPTH_RADII * R if scene.dim == 3 and "right" in scene.bc.clamped else 0.0))
     h = scene.cnem.h
     per_layer = 1 if scene.dim == 1 else _rings(scene.geometry.diameter / 2.0, h)
     n_pb, n_cb = 0.0, 0

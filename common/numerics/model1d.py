@@ -57,10 +57,10 @@ def default_checkpoints(scene) -> list[tuple[str, str, float]]:
 
 
 def default_packet_center(scene) -> float:
-    """``load.center = "auto"``: 60 % along the pure DEM part of the scene's (coupled) layout, m."""
-    L = scene.geometry.length
-    lo = max([z.b1 for z in scene.zones if z.dem_side > 0], default=0.0)
-    hi = min([z.b0 for z in scene.zones if z.dem_side < 0], default=L)
+    """``load.center = "auto"``: 60 % along the pure DEM part of the scene's (first) DEM region, m."""
+    L, L_B = scene.geometry.length, scene.coupling.L_B
+    a, b = scene.dem_regions[0]  # the first DEM region's pure part
+    lo, hi = (a + L_B if a > 0 else 0.0), (b - L_B if b < L else L)
     return lo + 0.6 * (hi - lo)
 
 

@@ -150,15 +150,17 @@ def advise_regions(scene: Scene) -> dict:
         out["wall_auto"] = w_dem
         L.append(f"  estimates: {costs}")
         return out
-    at = [f"regions.dem_start={ch.dem_start!r}"] + ([f"regions.dem_end={ch.dem_end!r}"] if ch.dem_end is not None else [])
+    from interface_server.auto_region import placement_overrides
+
+    at = placement_overrides(ch.dem_start, ch.dem_end, ch.dem_regions)
     w_auto, e_auto = _wall(scene, at)
-    out.update(wall_auto=w_auto, particles_auto=e_auto.particles, dem_start=ch.dem_start, dem_end=ch.dem_end)
+    out.update(wall_auto=w_auto, particles_auto=e_auto.particles, dem_start=ch.dem_start, dem_end=ch.dem_end,
+               dem_regions=ch.dem_regions)
     L.append(f"  {ch.placement()}: "
              f"{e_auto.particles:,} particles, ~{fd(w_auto)}: {_times(w_dem, w_auto)} the full DEM, "
              f"{w_auto / w_cnem:.3g} times the full CNEM (which cannot break)")
     L.append(f"  estimates: {costs}")
-    pins = f"--set regions.dem_start=\"{ch.dem_start * 1e3:.4g} mm\"" + (
-        f" --set regions.dem_end=\"{ch.dem_end * 1e3:.4g} mm\"" if ch.dem_end is not None else "")
+    pins = " ".join(f"--set '{o}'" for o in at)
     L.append(f"  scene lines: --set regions.dem=auto (or {pins})")
     return out
 
@@ -253,8 +255,10 @@ def advise(name: str, overrides: list[str] | None = None, *, check: bool = False
     scene = _coupled_scene(name, overrides or [])
     reg = advise_regions(scene) if regions else None
     if reg and reg.get("dem_start") is not None and scene.regions.dem == "auto":
-        scene = _reload(scene, [f"regions.dem_start={reg['dem_start']!r}"]    # the coupling where the run puts it
-                        + ([f"regions.dem_end={reg['dem_end']!r}"] if reg.get("dem_end") is not None else []))
+        from interface_server.auto_region import placement_overrides
+
+        scene = _reload(scene, placement_overrides(reg["dem_start"], reg.get("dem_end"),   # where the run puts it
+                                                   reg.get("dem_regions") or ()))
     values, lines, warns = explain_rules(scene)
     adv = Advice(scene, values, warnings=warns, regions=reg)
     if reg:
