@@ -70,7 +70,8 @@ from common.numerics.sampling import energy_sample, load_checkpoints
 from common.numerics.scni import NodalIntegration, cell_stiffness, lame, lumped_mass, scni, stiffness
 from common.numerics.spmv import SymmetricBlockMatrix
 from common.numerics.weights import zones_weight
-from cnem_solver.nodes import HullUnion, NodeSet, NotchedBox, cylinder_nodes, join_node_sets, notched_box_nodes
+from cnem_solver.nodes import (HullUnion, NodeSet, NotchedBox, box_nodes, cylinder_nodes, join_node_sets,
+                               notched_box_nodes)
 
 log = logging.getLogger(__name__)
 
@@ -463,12 +464,15 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
     x_lo, x_hi = parts[0][0], parts[-1][1]
     L = sum(p1 - p0 for p0, p1 in parts)  # the CNEM's length (both parts of CNEM | DEM | CNEM)
     notched = g.kind == "notched-box"
-    if notched:
-        if scene.model != "cnem":
-            raise SceneError("model", scene.model, "cnem for a notched-box")
+    if notched and scene.model == "cnem":
         box = notched_box(scene)
         nodes = notched_box_nodes(box, h, seed=seed)
         tri, _ = carve(nodes.x, box)
+    elif notched:  # coupled: the notch lies in a DEM region, the CNEM's parts are plain boxes
+        sets = [box_nodes((p1 - p0, g.width, g.height), h, origin=(p0, -0.5 * g.width, -0.5 * g.height), seed=seed + k)
+                for k, (p0, p1) in enumerate(parts)]
+        nodes = join_node_sets(sets)
+        tri, _ = carve(nodes.x, HullUnion([s_.x for s_ in sets]))
     elif len(parts) > 1:  # CNEM | DEM | CNEM: each part its cylinder, the gap carved out of their Delaunay
         sets = [cylinder_nodes(p1 - p0, g.diameter, h, x0=p0, seed=seed + k, surface=surface)
                 for k, (p0, p1) in enumerate(parts)]
@@ -551,7 +555,8 @@ def build_beam(scene: Scene, *, stabilisation: float = DEFAULT_STABILISATION, ma
              "%d loaded, volume %.6g m^3 (cylinder %.6g), built in %.2f s", n, len(tri.tets), ni.n_points,
              stabilisation, mass,
              int(clamped.sum()), loaded.size, float(ni.volumes.sum()),
-             notched_box(scene).volume if notched else math.pi * g.diameter**2 / 4 * L,
+             (notched_box(scene).volume if scene.model == "cnem" else g.width * g.height * L) if notched
+             else math.pi * g.diameter**2 / 4 * L,
              _time.perf_counter() - t0)
     return beam
 

@@ -505,20 +505,40 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
 
     g, mat, dem = scene.geometry, scene.material, scene.dem
     L, D = g.length, g.diameter
+    box = g.kind == "notched-box"
     parts = scene.dem_extents
     x_lo, x_hi = parts[0][0], parts[-1][1]
     tol = 1e-9 * L
     clamp_left = "left" in scene.bc.clamped and abs(x_lo) < tol
     clamp_right = "right" in scene.bc.clamped and abs(x_hi - L) < tol
     xs, rs, ps, volume = [], [], [], 0.0
+
+    def solid(x0, x1):
+        return (_box_domain(scene, x0, x1) if box else
+                Cylinder(length=x1 - x0, diameter=D, origin=(x0, 0.0, 0.0)))
+
+    def packed(domain, seed):
+        pk = pack(domain, mean_radius=dem.mean_radius, dispersion=dem.dispersion, seed=seed,
+                  bond_gap=dem.bond_gap, progress=progress)
+        return np.asarray(pk.positions, float), np.asarray(pk.radii, float), np.asarray(pk.bond_pairs, np.int64)
+
+    body = None
+    if scene.model == "coupled" and dem.packing == "body":  # the full DEM's packing, cut to the regions
+        b_lo, b_hi = (CLAMP_DEPTH * dem.mean_radius * ("left" in scene.bc.clamped),
+                      CLAMP_DEPTH * dem.mean_radius * ("right" in scene.bc.clamped))
+        body = packed(solid(-b_lo, L + b_hi), dem.seed)
     for k, (p_lo, p_hi) in enumerate(parts):  # one packing per DEM region (several regions: several bodies)
         c_lo, c_hi = clamp_left and k == 0, clamp_right and k == len(parts) - 1
         ext_lo, ext_hi = (CLAMP_DEPTH * dem.mean_radius * c for c in (c_lo, c_hi))
-        domain = Cylinder(length=p_hi - p_lo + ext_lo + ext_hi, diameter=D, origin=(p_lo - ext_lo, 0.0, 0.0))
-        pk = pack(domain, mean_radius=dem.mean_radius, dispersion=dem.dispersion, seed=dem.seed + k,
-                  bond_gap=dem.bond_gap, progress=progress)
-        xp, rp = np.asarray(pk.positions, float), np.asarray(pk.radii, float)
-        pp = np.asarray(pk.bond_pairs, np.int64)
+        domain = solid(p_lo - ext_lo, p_hi + ext_hi)
+        if body is None:
+            xp, rp, pp = packed(domain, dem.seed + k)
+        else:
+            bx, br, bp = body
+            inside = (bx[:, 0] >= p_lo - ext_lo) & (bx[:, 0] <= p_hi + ext_hi)
+            index = np.cumsum(inside) - 1
+            pp = index[bp[inside[bp[:, 0]] & inside[bp[:, 1]]]]
+            xp, rp = bx[inside], br[inside]
         # rattlers (no bond, ~0.4 % of a packing) and small bonded clusters detached from the body would
         # float free in a bonded DEM (a detached pair at a loaded end flies off): keep the largest component
         keep = largest_bonded_component(xp.shape[0], pp)
@@ -537,8 +557,10 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
         # (predict / predict_rest) then stream two contiguous ranges instead of interleaved subsets
         first, rest = bonds_touching(pairs, _bridge_particles(scene, x), x.shape[0])
         pairs = pairs[np.concatenate([first, rest])]
-    lateral = 0.5 * D - np.hypot(x[:, 1], x[:, 2])
-    if dem.mass == "inertia":
+    # depth below the lateral surface (the box's: its four long faces; the notch's faces are left out)
+    lateral = (np.minimum(0.5 * g.width - np.abs(x[:, 1]), 0.5 * g.height - np.abs(x[:, 2])) if box
+               else 0.5 * D - np.hypot(x[:, 1], x[:, 2]))
+    if dem.mass == "inertia" and not box:   # the matching is a cylinder's polar inertia
         density = inertia_matched_density(x, radius, lateral, mat.rho * volume, D)
     else:
         density = mat.rho * volume / float(np.sum(4.0 / 3.0 * math.pi * radius**3))
@@ -629,6 +651,24 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
 #: A crack in a bridging zone: the zone moved this many mean diameters clear of it (the scatter of a crack's
 #: bond midpoints about its plane is about one diameter; the other one keeps the zone's first particles bonded).
 CRACK_ZONE_CLEARANCE = 2.0
+
+
+def _box_domain(scene: Scene, x0: float, x1: float):
+    """The notched box (``geometry.kind = "notched-box"``) over x in [x0, x1] as a solid: the box less its
+    slot(s) where they meet the part (cnem_solver.nodes.NotchedBox's shape)."""
+    from dem_solver.geometry import Box, Difference
+
+    g = scene.geometry
+    W, H = g.width, g.height
+    body = Box(lo=(x0, -0.5 * W, -0.5 * H), hi=(x1, 0.5 * W, 0.5 * H))
+    n0, n1 = g.notch_x - 0.5 * g.notch_width, g.notch_x + 0.5 * g.notch_width
+    if n1 <= x0 or n0 >= x1:
+        return body
+    z_tip, pad = 0.5 * H - g.notch_depth, 0.1 * H   # the slots stick out of the box: no sliver faces
+    cuts = [Box(lo=(n0, -0.5 * W - pad, z_tip), hi=(n1, 0.5 * W + pad, 0.5 * H + pad))]
+    if g.notch_sides == "both":
+        cuts.append(Box(lo=(n0, -0.5 * W - pad, -0.5 * H - pad), hi=(n1, 0.5 * W + pad, -z_tip)))
+    return Difference(body, *cuts)
 
 
 def crack_in_zone_message(scene: Scene, t: float, x_crack: float, n_bonds: int, weight: float, zone=None) -> str:

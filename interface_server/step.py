@@ -18,7 +18,7 @@ import numpy as np
 
 from common.errors import SolverError
 from interface_server.coupling import SideData
-from interface_server.coupling3d import Circle, make_coupler
+from interface_server.coupling3d import Circle, Rectangle, make_coupler
 from interface_server.zones import ZonedCoupler
 
 log = logging.getLogger(__name__)
@@ -26,11 +26,19 @@ log = logging.getLogger(__name__)
 COND_LIMIT = 1e12  # beyond this the per-step solve loses more than 4 of the 16 digits of the multipliers
 
 
+def section_of(scene):
+    """The beam's cross-section: a circle of radius D/2, or the box's width x height rectangle."""
+    g = scene.geometry
+    if g.kind == "notched-box":
+        return Rectangle((-0.5 * g.width, -0.5 * g.height), (0.5 * g.width, 0.5 * g.height))
+    return Circle(0.5 * g.diameter)
+
+
 def build_coupler(scene, cnem: SideData, dem: SideData, dt: float):
     """The scene's coupler: 1D, or 3D with the beam's circular section of radius D/2; with several
     bridging zones one per zone (:class:`interface_server.zones.ZonedCoupler`)."""
     cp = scene.coupling
-    options = {"section": Circle(0.5 * scene.geometry.diameter)} if scene.dim == 3 else {}
+    options = {"section": section_of(scene)} if scene.dim == 3 else {}
 
     def make(c: SideData, d: SideData, zone: tuple[float, float]):
         return make_coupler(c, d, zone, cp.h_B, cp.junction_length, dt, **options)

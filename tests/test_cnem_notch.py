@@ -183,7 +183,9 @@ def test_notched_beam_scene():
     # answer is larger; measured +9.4 % (h = 2.5 mm), +9.3 % (1.67 mm); P1 FE on the same
     # tetrahedra +6.3 %, +7.3 % (stiff, converging from below)
     assert 1.03 < u / u1d < 1.15
-    for override, field in ((["model=dem"], "geometry.kind"), (["geometry.notch_depth=9mm"], "geometry.notch_depth"),
+    # coupled, the notch must lie in a DEM region's pure part (the CNEM's parts are plain boxes)
+    for override, field in ((["model=coupled", "regions.dem_start=60mm"], "geometry.notch_x"),
+                            (["geometry.notch_depth=9mm"], "geometry.notch_depth"),
                             (["geometry.notch_x=1mm"], "geometry.notch_x")):
         with pytest.raises(SceneError, match=field):
             load_scene("notched-beam", override)

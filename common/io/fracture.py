@@ -80,6 +80,43 @@ def crack_in_zone(midpoints: np.ndarray | None, t_fail: np.ndarray | None, zone)
     return out
 
 
+def fracture_metrics(run: dict) -> dict:
+    """The summary's ``broken_bonds``, ``first_failure_time`` (s) and ``first_failure_x`` (m, the first broken
+    bond's midpoint) and ``broken_x_range`` ([min, max] of the broken bonds' midpoints along x, m) of a 3D
+    scene whose DEM can break and that is not a spall bar (whose own metrics give these); a full CNEM of
+    such a scene gets ``fracture_note`` saying it cannot fracture. {} for other runs."""
+    from common.io.scene import loads_scene
+
+    d = run.get("dem") if isinstance(run.get("dem"), dict) else None
+    text = run.get("scene") or next((run[r]["attrs"].get("scene") for r in ("dem", "cnem")
+                                     if isinstance(run.get(r), dict) and run[r].get("attrs", {}).get("scene")), None)
+    if not text:
+        return {}
+    try:
+        scene = loads_scene(text)
+    except Exception:  # a scene this build cannot read
+        return {}
+    if scene.dim != 3 or scene.load.kind == "pulse" or scene.dem.failure == "none":
+        return {}
+    out = {"broken_bonds": None, "first_failure_time": None, "first_failure_x": None, "broken_x_range": None,
+           "fracture_note": None}
+    if d is None:
+        out["fracture_note"] = "a linear-elastic continuum cannot fracture: no crack is computed"
+        return out
+    mid, tf = d.get("fracture/bond_midpoint"), d.get("fracture/bond_t_fail")
+    if mid is None or tf is None or np.size(tf) == 0:
+        return out
+    last = np.asarray(tf)[-1] if np.ndim(tf) == 2 else np.asarray(tf)
+    broken = np.isfinite(last)
+    out["broken_bonds"] = int(broken.sum())
+    if broken.any():
+        x = np.asarray(mid)[:, 0]
+        k = int(np.flatnonzero(broken)[np.argmin(last[broken])])
+        out.update(first_failure_time=float(last[k]), first_failure_x=float(x[k]),
+                   broken_x_range=[float(x[broken].min()), float(x[broken].max())])
+    return out
+
+
 def crack_zone_metrics(run: dict) -> dict:
     """The summary's ``crack_in_zone_*`` keys (:func:`crack_in_zone`) of a coupled run whose DEM can break, read
     from a run dict (:func:`common.io.results.read_run`), with ``crack_in_zone_note`` saying what a crack there
@@ -160,4 +197,41 @@ def plot_free_face(time: np.ndarray | None, velocity: np.ndarray | None, title: 
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    save(fig, path, out)
+
+
+def plot_cracks_side_by_side(runs: list[tuple[str, np.ndarray, np.ndarray]], path, out: list,
+                             zones: list | None = None, x_range: tuple[float, float] | None = None) -> None:
+    """Two or more runs' crack patterns side by side: for each (label, midpoints (m, 3) m, t_fail (nf, m) or (m,)
+    s) its broken bonds on the x-z plane (mm), coloured by time of failure on one shared scale, the bridging
+    ``zones`` [(b0, b1), ...] m shaded; ``x_range`` (m) the window shown."""
+    from common.io.figures import new_figure, save
+
+    sets = []
+    for label, mid, tf in runs:
+        last = np.asarray(tf)[-1] if np.ndim(tf) == 2 else np.asarray(tf)
+        b = np.isfinite(last)
+        sets.append((label, np.asarray(mid)[b] * 1e3, last[b] * 1e6))
+    times = np.concatenate([s[2] for s in sets]) if sets else np.zeros(0)
+    if not times.size:
+        return
+    fig = new_figure(4.6 * len(sets), 4.4)
+    axes = np.atleast_1d(fig.subplots(1, len(sets), sharey=True))
+    sc = None
+    for ax, (label, p, t) in zip(axes, sets):
+        for k, (b0, b1) in enumerate(zones or []):
+            ax.axvspan(b0 * 1e3, b1 * 1e3, color="C2", alpha=0.15, lw=0, label="bridging zone" if k == 0 else None)
+        order = np.argsort(-t)
+        sc = ax.scatter(p[order, 0], p[order, 2], c=t[order], s=9, cmap="viridis", linewidths=0,
+                        vmin=float(times.min()), vmax=float(times.max()))
+        ax.set_title(f"{label}: {t.size} broken bonds\nfirst at {t.min():.4g} µs" if t.size else f"{label}: none",
+                     fontsize=9)
+        ax.set_xlabel("x (mm)")
+        if x_range is not None:
+            ax.set_xlim(x_range[0] * 1e3, x_range[1] * 1e3)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("z (mm)")
+    if zones:
+        axes[0].legend(loc="lower left", fontsize=8, framealpha=0.9)
+    fig.colorbar(sc, ax=list(axes), label="time of failure (µs)")
     save(fig, path, out)

@@ -51,7 +51,7 @@ from common.io.report_data import scene_name as _scene_name
 from common.io.report_energy import _energy_metrics
 from common.io.report_plots import PLOTS_DIR_NAME, make_plots
 from common.io.results import read_run, run_outcome
-from common.io.fracture import crack_zone_metrics
+from common.io.fracture import crack_zone_metrics, fracture_metrics
 from common.io.report_regions import region_metrics
 
 log = logging.getLogger(__name__)
@@ -170,6 +170,7 @@ def summarize(run_dir) -> dict:
     summary["cond_A"] = _finite_float(itf["attrs"].get("cond_A")) if itf is not None else None
     summary.update(beam)
     summary.update(crack_zone_metrics(run))  # coupled fracture: bonds broken in the bridging zone
+    summary.update(fracture_metrics(run))     # a breaking DEM that is not a spall bar: broken bonds, first failure
     summary.update(region_metrics(run_dir, run))  # regions.dem = "auto": the pre-run's choice (report_regions)
     summary["time_split"] = _time_split(run)
     return _jsonable(summary)

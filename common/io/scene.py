@@ -57,7 +57,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
             "failure": ("choice:" + ",".join(FAILURES), ""), "failure_stress": ("choice:normal,von_mises", ""),
             "strength": ("pressure|auto", ">0"), "contacts": ("choice:" + ",".join(CONTACTS), ""),
             "friction": ("dimensionless", "[0,10]"), "engine": ("choice:" + ",".join(DEM_ENGINES), ""),
-            "ranks": ("int", "[1,4096]")},
+            "ranks": ("int", "[1,4096]"), "packing": ("choice:region,body", "")},
     "cnem": {"h": ("length", ">0"), "stabilisation": ("dimensionless", "[0,1]"),
              "mass": ("choice:inertia,lumped", "")},
     "regions": {"dem_start": ("length", ">=0"), "dem_lead": ("length|auto", ">=0"), "dem_end": ("length|auto", ">0"),
@@ -422,16 +422,26 @@ def _resolve_auto_lead(conv: dict) -> None:
 
 
 def _check_notched_box(s: Scene, errs: _Errors) -> None:
-    """The notched box is a 3D full-CNEM specimen; the notch must leave a ligament and miss the ends."""
+    """The notched box is a 3D specimen; the notch must leave a ligament and miss the ends; coupled, it must lie
+    in the pure part of a DEM region (the CNEM's parts are plain boxes)."""
     g = s.geometry
     if s.dim != 3:  # dim missing (it defaults to 1) or wrong: the field to fix is dim
         errs.append(SceneError("dim", s.dim, "3 for geometry.kind = 'notched-box' (dim defaults to 1: write dim = 3 "
                                              "at the top of the file)"))
         return
-    if s.model != "cnem":
-        errs.append(SceneError("geometry.kind", g.kind, "cylinder (notched-box needs dim = 3 and model = cnem)"))
-        return
     x1, x2 = g.notch_x - g.notch_width / 2, g.notch_x + g.notch_width / 2
+    if s.model == "coupled":
+        L, L_B = g.length, s.coupling.L_B
+        pure = [(a + (L_B if a > 0 else 0.0), b - (L_B if b < L else 0.0)) for a, b in s.dem_regions]
+        if not any(a <= x1 and x2 <= b for a, b in pure):
+            errs.append(SceneError("geometry.notch_x", g.notch_x, f"a notch [{x1:g}, {x2:g}] m inside the pure part of "
+                                   "a DEM region (" + ", ".join(f"[{a:g}, {b:g}] m" for a, b in pure)
+                                   + "): the continuum's parts are plain boxes"))
+    if s.model != "cnem" and 2 * s.dem.mean_radius > min(g.notch_width, g.notch_depth):
+        errs.append(SceneError("dem.mean_radius", s.dem.mean_radius, f"at most half the notch's width and depth "
+                               f"({min(g.notch_width, g.notch_depth) / 2:g} m): particles must resolve it"))
+    if s.model == "dem":
+        return
     if not (s.cnem.h <= x1 and x2 <= g.length - s.cnem.h):
         errs.append(SceneError("geometry.notch_x", g.notch_x, f"a notch [{x1:g}, {x2:g}] m at least cnem.h = "
                                f"{s.cnem.h:g} m from both ends of [0, {g.length:g}] m"))

@@ -89,6 +89,11 @@ class DEM:
     ``lammps`` (LAMMPS's BPM package on the same packing, bonds, loads and weights; the optional
     extra ``pip install -e '.[lammps]'``, docs/adapters.md); ``ranks`` the MPI ranks it runs on
     (``lammps`` only; the process's rank 0 alone speaks to the others).
+
+    ``packing`` (coupled, 3D): ``region`` (each DEM region packed alone) or ``body`` (the particles
+    of the full DEM's packing of the whole body, seed ``seed``, cut to the DEM regions: the coupled
+    run and the full DEM of the same seed hold the same particles where both have them, so that
+    what differs between them is the coupling, not the packing's randomness).
     """
 
     mean_radius: float = 5e-5  # m
@@ -106,6 +111,7 @@ class DEM:
     friction: float = 0.0
     engine: str = "builtin"
     ranks: int = 1
+    packing: str = "region"
 
 
 @dataclass(frozen=True)

@@ -110,7 +110,15 @@ def particle_count(scene) -> int:
         tol = 1e-9 * L
         clamps = (("left" in scene.bc.clamped and abs(ext[0]) < tol)
                   + ("right" in scene.bc.clamped and abs(ext[1] - L) < tol))
-        volume = math.pi * scene.geometry.diameter**2 / 4.0 * (length + CLAMP_DEPTH_RADII * R * clamps)
+        g = scene.geometry
+        extent = length + CLAMP_DEPTH_RADII * R * clamps
+        if g.kind == "notched-box":  # the box over the part, less the slots' share in it
+            n0, n1 = g.notch_x - 0.5 * g.notch_width, g.notch_x + 0.5 * g.notch_width
+            inside = max(0.0, min(n1, ext[1]) - max(n0, ext[0]))
+            slots = (2 if g.notch_sides == "both" else 1) * g.notch_depth * g.width * inside
+            volume = g.width * g.height * extent - slots
+        else:
+            volume = math.pi * g.diameter**2 / 4.0 * extent
         d = scene.dem.dispersion
         total += int(round(PACKING_COMPACTNESS * volume / (4.0 / 3.0 * math.pi * R**3 * (1.0 + d * d))))
     return total
@@ -140,7 +148,12 @@ def mediator_node_count(scene) -> int:
     if scene.dim == 1:
         return n_z * (int(round(L_B / h_B)) + 1)
     inset = HULL_INSET_RADII * scene.dem.mean_radius
-    return n_z * _layers(max(L_B - inset, h_B), h_B) * _rings(max(scene.geometry.diameter / 2.0 - inset, h_B), h_B)
+    g = scene.geometry
+    if g.kind == "notched-box":
+        section = _layers(max(g.width - 2 * inset, h_B), h_B) * _layers(max(g.height - 2 * inset, h_B), h_B)
+    else:
+        section = _rings(max(g.diameter / 2.0 - inset, h_B), h_B)
+    return n_z * _layers(max(L_B - inset, h_B), h_B) * section
 
 
 def bridge_dof_count(scene, particles: int | None = None) -> int:
@@ -153,7 +166,9 @@ def bridge_dof_count(scene, particles: int | None = None) -> int:
     dem_len = (sum(x1 - x0 for x0, x1 in scene.dem_extents)
                + (CLAMP_DEPTH_RADII * R if scene.dim == 3 and "right" in scene.bc.clamped else 0.0))
     h = scene.cnem.h
-    per_layer = 1 if scene.dim == 1 else _rings(scene.geometry.diameter / 2.0, h)
+    g = scene.geometry
+    per_layer = (1 if scene.dim == 1 else _layers(g.width, h) * _layers(g.height, h) if g.kind == "notched-box"
+                 else _rings(g.diameter / 2.0, h))
     n_pb, n_cb = 0.0, 0
     for z in scene.zones:
         n_pb += n_p * min(1.0, (z.b1 - z.b0 + 2.0 * R) / dem_len)
