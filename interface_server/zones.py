@@ -13,6 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from common.errors import ProtocolError
@@ -56,6 +57,7 @@ class ZonedCoupler:
         self.dt = dt
         self._idx = {"cnem": split_side(cnem, self.zones), "dem": split_side(dem, self.zones)}
         self._n = {"cnem": cnem.ids.size, "dem": dem.ids.size}
+        self._width = 1 if cnem.positions.shape[1] == 1 else 3   # operator columns per dof (3D: x, y, z)
         self.couplers = []
         for k, z in enumerate(self.zones):
             ic, idd = self._idx["cnem"][k], self._idx["dem"][k]
@@ -83,6 +85,24 @@ class ZonedCoupler:
         ends = [spectrum_ends(c._A(l, c.block_diagonal)) for c in self.couplers]
         lmin, lmax = min(e[0] for e in ends), max(e[1] for e in ends)
         return float("inf") if not lmax > 0 or lmin <= 1e-14 * lmax else lmax / lmin
+
+    def _stacked(self, name: str, role: str) -> sp.csr_matrix:
+        """The zones' operators stacked over all the side's dofs: rows zone after zone, columns the side's."""
+        w, blocks = self._width, []
+        for k, c in enumerate(self.couplers):
+            op = getattr(c, name).tocoo()
+            dof = self._idx[role][k][op.col // w]
+            blocks.append(sp.csr_matrix((op.data, (op.row, w * dof + op.col % w)), shape=(op.shape[0], w * self._n[role])))
+        return sp.vstack(blocks).tocsr()
+
+    @property
+    def C_C(self) -> sp.csr_matrix:
+        """C_C of the whole system (sum of the zones' rows, n_B x n_C; 3D: x3), m (paper eq. 70)."""
+        return self._stacked("C_C", "cnem")
+
+    @property
+    def c_D(self) -> sp.csr_matrix:
+        return self._stacked("c_D", "dem")
 
     @property
     def n_mediator(self) -> int:

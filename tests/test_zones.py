@@ -124,6 +124,8 @@ def test_zoned_coupler_is_the_block_diagonal_solve():
         Cd[:, idd[k]] = c.c_D.toarray()
         rows_c.append(Cc.tocsr()), rows_d.append(Cd.tocsr())
     C_C, c_D = sp.vstack(rows_c).tocsr(), sp.vstack(rows_d).tocsr()
+    # the coupler's own stacked operators (the linear analysis uses them) are these
+    assert abs(zc.C_C - C_C).max() == 0 and abs(zc.c_D - c_D).max() == 0
     A = 0.5 * dt * (C_C @ sp.diags(1 / cnem.masses) @ C_C.T + c_D @ sp.diags(1 / dem.masses) @ c_D.T)
     lam = np.linalg.solve(A.toarray(), C_C @ v_c - c_D @ v_d)
     np.testing.assert_allclose(res["lambda"], lam, rtol=1e-9, atol=1e-12 * np.abs(lam).max())
