@@ -154,6 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--duration", default=None, help="speed-accuracy: simulated time of every run, e.g. 150us")
     st.add_argument("--repeats", type=int, default=1,
                     help="speed-accuracy: timed passes over all the runs, one after the other (median and range)")
+    st.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="speed-accuracy --scene notched-fracture: a scene change of every run; repeatable")
     st.add_argument("--out", type=Path, default=None, help="study folder (default: studies/<what>-<time>)")
     st.add_argument("--progress", action="store_true", help="show each run's progress bar")
 
@@ -428,7 +430,8 @@ def default_study_dir(kind: str) -> Path:
 def _cmd_study(a) -> int:
     out = a.out if a.out is not None else default_study_dir(a.what)
     study = plugins.load(STUDIES, a.what, "study")
-    study(out, scene=a.scene, radius=a.radius, duration=a.duration, repeats=a.repeats, progress=a.progress)
+    study(out, scene=a.scene, radius=a.radius, duration=a.duration, repeats=a.repeats, progress=a.progress,
+          **({"overrides": a.overrides} if a.overrides else {}))
     print((out / "table.md").read_text(), end="")
     print(f"study folder: {out} (table.md, results.json, figure)")
     return 0

@@ -455,10 +455,18 @@ def format_stability_table(rows: list[StabilityRow], scene_name: str, crit: dict
 
 # ----------------------------------------------------------------------------- bdcouple.studies entry points
 def speed_accuracy(out_dir: Path, *, scene: str | None = None, radius: str | None = None, duration: str | None = None,
-                   repeats: int = 1, progress: bool = False, **_) -> None:
-    """``bdcouple study speed-accuracy`` (a pulse-loaded scene: the fracture study, :mod:`.spall_speed`)."""
+                   repeats: int = 1, progress: bool = False, overrides: list | None = None, **_) -> None:
+    """``bdcouple study speed-accuracy`` (a pulse-loaded scene: the fracture study, :mod:`.spall_speed`; a notched
+    box that can break: :mod:`.notched_speed`, the only one that takes ``overrides``)."""
+    from interface_server.studies.notched_speed import is_notched_scene, run_notched_speed
     from interface_server.studies.spall_speed import is_fracture_scene, run_spall_speed
 
+    if scene and is_notched_scene(scene):
+        run_notched_speed(out_dir, scene, radius=radius, progress=progress,
+                          overrides=list(overrides or []) + ([f"time.duration={duration}"] if duration else []))
+        return
+    if overrides:
+        raise BdcoupleError("study speed-accuracy: --set is taken by the notched box's study only (--scene notched-fracture)")
     if scene and is_fracture_scene(scene):
         run_spall_speed(out_dir, scene, radius=radius, progress=progress)
         return
