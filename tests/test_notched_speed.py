@@ -93,7 +93,7 @@ def test_pareto_front_and_best_coupled_run():
     assert "goal is met" in verdict(rows)
     assert verdict(rows[:2]) == "No coupled run meets the accuracy."
     # the CNEM's row: drawn with 100 % on all three, not left out
-    assert "| full CNEM | – | – | – | 300 | 3.0 | – | 13.33x | 80 | 13.35 us | 48.27 mm | 100.0 % / 100.0 % / 100.0 % | " \
+    assert "| full CNEM | – | – | – | 300 | – / – | 3.0 | – | 13.33x | 80 | 13.35 us | 48.27 mm | 100.0 % / 100.0 % / 100.0 % | " \
            "100.0 % | no |" in table
 
 

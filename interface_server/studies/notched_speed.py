@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -75,6 +75,9 @@ class NotchedRow:
     errors: dict              # name -> error against the full DEM ({} for the reference itself)
     error: float              # the largest of them
     meets: bool | None        # the accuracy above (None for the reference)
+    step_s: float | None = None       # the slowest process's step (its loop / steps), measured
+    estimate_step_s: float | None = None  # the cost model's step
+    split: dict = field(default_factory=dict)  # role -> its summary's time split (step_s, parts' shares)
 
 
 def is_notched_scene(scene_name: str) -> bool:
@@ -191,6 +194,9 @@ def run_notched_speed(out_dir: Path, scene_name: str = "notched-fracture", radiu
             frac, s.get("broken_bonds"), s.get("first_failure_time"), s.get("first_failure_x"),
             None if bond is None or ref_bond is None else float(np.linalg.norm(bond - ref_bond)),
             bool(s.get("crack_in_zone_time") is not None), errs, worst(errs), None if k == 0 else meets(errs)))
+        ts = {role: v for role, v in (s.get("time_split") or {}).items() if isinstance(v, dict) and "step_s" in v}
+        rows[-1].step_s = max((v["step_s"] for v in ts.values()), default=None)
+        rows[-1].estimate_step_s, rows[-1].split = est.step_s, ts
     particles = _measured_particles(done)
     for r, n in zip(rows, particles):
         if n is not None:
@@ -227,9 +233,10 @@ def format_table(rows: list[NotchedRow], scene_name: str, overrides=(), radius: 
              "diameter of the full DEM's, else 100 %) and the broken-bond count's relative error at the end; 100 % "
              "for a run that does not fracture. Meets: first failure within 5 %, the same first bond, broken bonds "
              "within 10 %. Wall: the whole run with the caches warm; estimate: the cost model's (bdcouple check).", "",
-             "| run | DEM share | particles | CNEM nodes | steps | wall (s) | estimate (s) | speed-up | broken bonds | "
-             "first failure | first bond x | error: first / bond / count | error | meets | crack in a zone | Pareto |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| run | DEM share | particles | CNEM nodes (cost model) | steps | step (ms), measured / estimate | wall (s) | "
+             "estimate (s) | speed-up | broken bonds | first failure | first bond x | error: first / bond / count | "
+             "error | meets | crack in a zone | Pareto |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for i, r in enumerate(rows):
         e = r.errors
         errs = " / ".join(_p(e.get(k)) for k in ("first_failure_time", "first_bond", "broken_bonds")) if e else "reference"
@@ -237,11 +244,21 @@ def format_table(rows: list[NotchedRow], scene_name: str, overrides=(), radius: 
         fx = "–" if r.first_failure_x is None else f"{r.first_failure_x * 1e3:.2f} mm"
         share = "–" if r.dem_fraction is None else f"{100 * r.dem_fraction:.0f} %"
         est = "–" if r.estimate_s is None else f"{r.estimate_s:.1f}"
-        lines.append(f"| {r.label} | {share} | {_n(r.particles)} | {_n(r.cnem_nodes)} | {_n(r.steps)} | {r.wall_s:.1f} | "
+        step = " / ".join("–" if v is None else f"{1e3 * v:.2f}" for v in (r.step_s, r.estimate_step_s))
+        lines.append(f"| {r.label} | {share} | {_n(r.particles)} | {_n(r.cnem_nodes)} | {_n(r.steps)} | {step} | "
+                     f"{r.wall_s:.1f} | "
                      f"{est} | {ref.wall_s / r.wall_s:.2f}x | {_n(r.broken_bonds)} | {ff} | {fx} | {errs} | "
                      f"{_p(r.error) if e else '–'} | {'–' if r.meets is None else ('yes' if r.meets else 'no')} | "
                      f"{'yes' if r.crack_in_zone else ''} | {'yes' if i in front else ''} |")
-    lines += ["", verdict(rows)]
+    lines += ["", verdict(rows), "", "Time split per process (ms per step; share of its step loop):", ""]
+    for r in rows:
+        parts = []
+        for role in ("dem", "cnem", "interface"):
+            v = r.split.get(role)
+            if v:
+                fr = ", ".join(f"{k[:-9]} {100 * x:.0f} %" for k, x in sorted(v.items()) if k.endswith("_fraction"))
+                parts.append(f"{role} {1e3 * v['step_s']:.2f} ms" + (f" ({fr})" if fr else ""))
+        lines.append(f"- {r.label}: " + ("; ".join(parts) or "–"))
     return "\n".join(lines) + "\n"
 
 
