@@ -138,7 +138,7 @@ OVERRIDES = [
     ("beam-packet", BEAM, ["load.kind=packet", 'load.magnitude="1 um"', "load.kh=0.5"], "load.kind"),
     ("beam-radius-over-D6", BEAM, ["dem.mean_radius=4mm"], "dem.mean_radius"),
     ("beam-E_mu-auto-text", BEAM, ['dem.E_mu="automatic"'], "dem.E_mu"),
-    ("notched-box-dem", "notched-beam", ["model=dem"], "geometry.kind"),
+    ("notched-box-notch-outside-dem", "notched-beam", ["model=coupled", "regions.dem_start=60mm"], "geometry.notch_x"),
 ]
 
 
