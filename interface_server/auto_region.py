@@ -36,7 +36,7 @@ from common.numerics import auto_region as ar
 
 log = logging.getLogger(__name__)
 
-RECORD_VERSION = "auto-region-4"   # bump when the pre-run or the record changes: part of the cache key
+RECORD_VERSION = "auto-region-5"   # bump when the pre-run or the record changes: part of the cache key
 
 
 @dataclass
@@ -93,6 +93,14 @@ def prerun(scene: Scene) -> PreRun:
     G = eng.ni.G
     keep = np.ones(eng.n_nodes, bool)
     keep[eng.loaded] = False            # the struck face's nodes (module doc)
+    if eng.loaded.size:
+        # and the DEM's platen: its bonds within LOAD_GRIP diameters of the loaded face never break
+        # (dem_solver.beam3d), so the continuum's stress concentration under the point loads there asks
+        # for no particles
+        from dem_solver.beam3d import LOAD_GRIP
+
+        x_face = float(eng.x0[eng.loaded, 0].mean())
+        keep &= np.abs(eng.x0[:, 0] - x_face) >= LOAD_GRIP * 2.0 * sc.dem.mean_radius
     peak = np.full(eng.n_nodes, -np.inf)
     first = np.full(eng.n_nodes, np.nan)
     lid, xl = ar.layer_ids(eng.x0[:, 0], 0.25 * float(eng.nodes.h))

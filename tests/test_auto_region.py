@@ -204,3 +204,19 @@ def test_the_cheaper_of_the_layouts_holding_the_regions():
     assert full.model == "dem" and full.dem_span == (0.0, 40e-3) and full.regions == lay.regions
     assert "2.8 times the full DEM" in full.notes[-1]
     assert ar.cheapest(ar.layout([], 40e-3, 2.5e-3, 1e-3), 9.0, 1.0).model == "cnem"   # no DEM stays no DEM
+
+
+def test_prerun_leaves_out_the_load_platen():
+    """The DEM's bonds within LOAD_GRIP diameters of the loaded face never break: the pre-run keeps no node
+    there, and on the notched box in tension its criterion then peaks at the notch (before, the point loads'
+    concentration next to the face, 143 % of the strength at x = 95 mm, outranked the notch's 142 %)."""
+    from dem_solver.beam3d import LOAD_GRIP
+    from interface_server.auto_region import prerun
+
+    scene = load_scene("notched-fracture", ["regions.dem=auto"])
+    pre = prerun(scene)
+    grip = LOAD_GRIP * 2.0 * scene.dem.mean_radius
+    assert np.all(pre.x[:, 0] <= scene.geometry.length - grip)
+    g = scene.geometry
+    x_peak = float(pre.x[np.argmax(pre.peak), 0])
+    assert abs(x_peak - g.notch_x) <= 0.5 * g.notch_width + scene.cnem.h   # the notch's layer or its neighbour
