@@ -631,6 +631,11 @@ def build_beam(scene: Scene, progress: bool = False) -> Beam3D:
         xm = 0.5 * (x[pairs[:, 0], 0] + x[pairs[:, 1], 0])
         if holds_load:
             strength[np.abs(xm - load_x) < LOAD_GRIP * 2.0 * dem.mean_radius] = np.inf
+        if scene.model == "coupled":  # the lead beyond a zone (weight eps, unconstrained) is no material: it
+            # keeps the zone's particles interior ones; its open face takes the continuum's waves as a free end
+            # would and broke a few bonds when the spall bar's blow passed (docs/physics.md 3.6)
+            inside = np.any([(xm >= a) & (xm <= b) for a, b in scene.dem_regions], axis=0)
+            strength[~inside] = np.inf
         # the hydrostatic criterion's particle volumes: the spheres' over the packing's compactness
         vol = 4.0 / 3.0 * math.pi * radius**3
         failure = BondFailure(strength, mode, volume=vol * volume / float(vol.sum()))

@@ -73,3 +73,16 @@ def test_energy_budget_closes(runs, model):
     """work = kinetic + elastic + released + contact within 1 % of the work (measured 1.9e-4 and 1.7e-4 of it)."""
     err, work = _budget(runs[model][2])
     assert work > 0 and err < 0.01 * work
+
+
+def test_the_lead_beyond_the_zones_cannot_break(runs):
+    """The particles packed beyond a zone (the lead, weight eps, unconstrained) are no material: their bonds
+    have no strength limit; every bond inside the DEM region keeps its own."""
+    scene, eng, _ = runs["coupled"]
+    d = eng["dem"]
+    p = d.bonds.pairs
+    xm = 0.5 * (d.x0[p[:, 0], 0] + d.x0[p[:, 1], 0])
+    (a, b), = scene.dem_regions
+    lead = (xm < a) | (xm > b)
+    assert lead.any() and np.all(np.isinf(d.failure.strength[lead]))
+    assert np.all(np.isfinite(d.failure.strength[~lead]))
