@@ -89,6 +89,8 @@ def test_pareto_front_and_best_coupled_run():
     assert best_coupled(rows).label == "C"
     v = verdict(rows)
     assert "40.0 s: 5.00x faster" in v and "missed by a factor 1.60" in v and "predicted 5.00x" in v
+    rows[4].wall_s = 80.0  # slower than the full DEM: said so
+    assert "2.00x slower (a speed-up of 0.50x)" in verdict([rows[0], rows[4]])
     rows[4].wall_s = 5.0  # 8x exactly
     assert "goal is met" in verdict(rows)
     assert verdict(rows[:2]) == "No coupled run meets the accuracy."

@@ -274,7 +274,8 @@ def verdict(rows: list[NotchedRow]) -> str:
     goal = (f"the {SPEEDUP_GOAL:g}x goal is met" if s >= SPEEDUP_GOAL
             else f"the {SPEEDUP_GOAL:g}x goal is missed by a factor {SPEEDUP_GOAL / s:.2f}")
     return (f"Fastest coupled run at the accuracy: {best.label}, {best.wall_s:.1f} s against the full DEM's "
-            f"{ref.wall_s:.1f} s: {s:.2f}x faster{est}; {goal}.")
+            f"{ref.wall_s:.1f} s: " + (f"{s:.2f}x faster" if s >= 1 else f"{1 / s:.2f}x slower (a speed-up of {s:.2f}x)")
+            + f"{est}; {goal}.")
 
 
 def _n(x) -> str:
