@@ -30,13 +30,16 @@ from interface_server.studies.speed import _launch, _outcome, _summary, pareto_f
 log = logging.getLogger(__name__)
 
 WARN = "coupling.on_crack_in_zone=warn"
+#: the coupled runs hold the full DEM's own particles (dem.packing = body) and every run is struck at x = 0
+#: (the coupled bar's face, the CNEM's): the runs then differ by the model, not by the packing or the end met
+BODY, FACE = "dem.packing=body", "load.face=start"
 #: (label, overrides) of the runs after the two full models: the DEM region's lengths along the 40 mm bar
 SPALL_SETTINGS = (
-    ("coupled, DEM on [8, 40] mm (the scene's)", ["model=coupled", WARN]),
-    ("coupled, DEM on [20, 40] mm", ["model=coupled", "regions.dem_start=20mm", WARN]),
-    ("coupled, DEM on [28, 40] mm", ["model=coupled", "regions.dem_start=28mm", WARN]),
-    ("coupled, DEM on [32, 40] mm", ["model=coupled", "regions.dem_start=32mm", WARN]),
-    ("auto (regions.dem = auto)", ["model=coupled", "regions.dem=auto", WARN]),
+    ("coupled, DEM on [8, 40] mm (the scene's)", ["model=coupled", WARN, BODY]),
+    ("coupled, DEM on [20, 40] mm", ["model=coupled", "regions.dem_start=20mm", WARN, BODY]),
+    ("coupled, DEM on [28, 40] mm", ["model=coupled", "regions.dem_start=28mm", WARN, BODY]),
+    ("coupled, DEM on [32, 40] mm", ["model=coupled", "regions.dem_start=32mm", WARN, BODY]),
+    ("auto (regions.dem = auto)", ["model=coupled", "regions.dem=auto", WARN, BODY]),
 )
 
 
@@ -108,7 +111,7 @@ def run_spall_speed(out_dir: Path, scene_name: str = "spall-bar", radius: str | 
     """Run the study; write results.json, table.md and speed_accuracy.png into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     base = [f"dem.mean_radius={radius}"] if radius else []
-    runs = [("full DEM", base + ["model=dem"]), ("full CNEM (no fracture)", base + ["model=cnem"])]
+    runs = [("full DEM", base + ["model=dem", FACE]), ("full CNEM (no fracture)", base + ["model=cnem", FACE])]
     runs += [(label, base + list(ov)) for label, ov in settings]
     scenes = [(label, load_scene(scene_name, ov), ov) for label, ov in runs]
     for i, (label, _, ov) in enumerate(scenes):  # warm-up: packings, calibrations, the auto pre-run, kernels
