@@ -21,6 +21,8 @@ VERIFICATIONS = {
     "coupled": ("the four validation beams coupled against their full DEM and theory (section 7)", "~15 min"),
     "strength": ("the strength calibration on fresh packings, both criteria (section 9)", "5-15 min"),
     "spall": ("the spall bar against the 1D theory (section 9)", "~3 min"),
+    "spall_coupled": ("the coupled spall bar against the full DEM at the four sigma0/sigma_t (section 13.2)",
+                      "~4 min"),
     "notched": ("the notched box's fracture, coupled (two zones) against the full DEM, three packings "
                 "(section 13.1)", "~2 min"),
     "zones": ("the tension beam with its DEM in the middle (two zones) against one zone and the full DEM "
