@@ -300,3 +300,14 @@ def test_automatic_layout_gives_valid_scene_lines():
     one = ar.layout([(25e-3, 75e-3)], 0.1, 5e-3, 2 * base.cnem.h, base.regions.dem_lead)
     scene1 = load_scene("validation-tension", sets + placement_overrides(one.dem_start, one.dem_end, one.dem_regions))
     assert scene1.dem_regions == (pytest.approx((20e-3, 80e-3)),) and len(scene1.zones) == 2
+
+
+def test_zone_clearance_from_the_expected_cracks():
+    """bdcouple advise: each zone's distance from the intervals over the threshold (0 inside one)."""
+    from interface_server.studies.advise import zone_clearances
+
+    zones = (Zone(0.03, 0.04, 1), Zone(0.06, 0.07, -1))
+    assert zone_clearances(zones, [(0.045, 0.055)]) == [pytest.approx(0.005), pytest.approx(0.005)]
+    assert zone_clearances(zones, [(0.035, 0.05)]) == [0.0, pytest.approx(0.01)]
+    assert zone_clearances(zones, [(0.045, 0.05), (0.08, 0.09)]) == [pytest.approx(0.005), pytest.approx(0.01)]
+    assert zone_clearances(zones, []) == [float("inf")] * 2

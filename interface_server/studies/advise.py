@@ -137,6 +137,13 @@ def advise_regions(scene: Scene) -> dict:
     iv = ", ".join(f"[{_mm(a)}, {_mm(b)}]" for a, b in ch.intervals)
     rg = ", ".join(f"[{_mm(a)}, {_mm(b)}]" for a, b in ch.regions)
     L.append(f"  over the threshold on {iv}; with the margin {_mm(ch.margin)} ({ch.margin_reason}): DEM regions {rg}")
+    gaps = zone_clearances(scene.zones, ch.intervals)
+    out["zone_clearance"] = [[z.b0, z.b1, g] for z, g in zip(scene.zones, gaps)]
+    if gaps:
+        L.append("  the scene's zones from the expected cracks (need >= the margin " + _mm(ch.margin) + "): " + ", ".join(
+            f"[{_mm(z.b0)}, {_mm(z.b1)}] " + ("inside them" if g <= 0 else _mm(g) + (" ok" if g >= ch.margin else
+                                                                                     " too near"))
+            for z, g in zip(scene.zones, gaps)))
     for note in ch.notes:
         L.append(f"  {note}")
     if ch.model == "dem":
@@ -201,6 +208,16 @@ def explain_rules(scene: Scene) -> tuple[dict, list[str], list[str]]:
     values = {"h_B": cp.h_B, "L_B": cp.L_B, "l": l, "weight": cp.weight, "eps": cp.eps,
               "dem_lead": lead if lead > 0 else lead_rule}
     return values, lines, warns
+
+
+def zone_clearances(zones, intervals) -> list[float]:
+    """Each zone's distance (m) from the nearest interval where the criterion exceeds the threshold (the
+    expected cracks); 0 when it overlaps one, inf without intervals."""
+    out = []
+    for z in zones:
+        d = [max(a - z.b1, z.b0 - b, 0.0) for a, b in intervals]
+        out.append(min(d) if d else float("inf"))
+    return out
 
 
 def _zones_text(scene: Scene) -> str:
