@@ -311,3 +311,23 @@ def test_zone_clearance_from_the_expected_cracks():
     assert zone_clearances(zones, [(0.035, 0.05)]) == [0.0, pytest.approx(0.01)]
     assert zone_clearances(zones, [(0.045, 0.05), (0.08, 0.09)]) == [pytest.approx(0.005), pytest.approx(0.01)]
     assert zone_clearances(zones, []) == [float("inf")] * 2
+
+
+def _lammps_reason():
+    from dem_solver.lammps import unavailable_reason
+
+    return unavailable_reason()
+
+
+@pytest.mark.skipif(_lammps_reason() is not None, reason=f"LAMMPS engine unavailable: {_lammps_reason()}")
+def test_two_zones_with_the_lammps_engine():
+    """The LAMMPS engine takes the built-in model's weights and bridge over both zones: its coupled tension
+    step matches the built-in engine's (free end 7.3089 um; measured 1.8e-6 apart: the bpm bond's nonlinear
+    terms and acos round-off, docs/validation.md 10)."""
+    out = {}
+    for engine in ("builtin", "lammps"):
+        scene, e = _beam([f"dem.engine={engine}"])
+        run = run_local(scene, e, n_steps=300)
+        assert max(run.residual) < 1e-12
+        out[engine] = run.samples["cnem"][-1]["free_end/displacement"][0]
+    assert out["lammps"] == pytest.approx(out["builtin"], rel=1e-4)
