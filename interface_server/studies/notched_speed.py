@@ -207,6 +207,14 @@ def run_notched_speed(out_dir: Path, scene_name: str = "notched-fracture", radiu
     return rows
 
 
+def replot(out_dir: Path, scene_name: str = "notched-fracture", subtitle: str = "") -> list[NotchedRow]:
+    """table.md and speed_accuracy.png again from a study's results.json (no run)."""
+    rows = [NotchedRow(**r) for r in json.loads((Path(out_dir) / "results.json").read_text())]
+    (Path(out_dir) / "table.md").write_text(format_table(rows, scene_name))
+    plot(rows, Path(out_dir) / "speed_accuracy.png", scene_name, subtitle)
+    return rows
+
+
 def _measured_particles(done) -> list[int | None]:
     out = []
     for _, d in done:
@@ -287,7 +295,7 @@ def plot(rows: list[NotchedRow], path: Path, scene_name: str, subtitle: str = ""
 
     from common.io.figures import new_figure, save
 
-    fig = new_figure(11, 6)
+    fig = new_figure(10, 8.5)
     ax = fig.subplots()
     floor = 1e-3  # the reference's zero error, drawn on the floor of the log axis
     x = [r.wall_s for r in rows]
@@ -302,6 +310,10 @@ def plot(rows: list[NotchedRow], path: Path, scene_name: str, subtitle: str = ""
                                                               f"{x[0] / xi:.2f}x faster, error {100 * r.error:.1f} %")
                          + (", misses the accuracy" if hollow else "") + ")")
         ax.annotate(str(k), (xi, yi), textcoords="offset points", xytext=(6, 6 if k % 2 else -12), fontsize=9)
+        if r.model == "coupled" and r.errors:  # the two numbers alone: shows what the first bond's site adds
+            ax.scatter([xi], [max(r.errors["first_failure_time"], r.errors["broken_bonds"], floor)], marker="x",
+                       color=c, s=40, zorder=3, label="first failure and broken bonds alone (the site left out)"
+                       if k == next(i for i, q in enumerate(rows, 1) if q.model == "coupled" and q.errors) else None)
     front = pareto_front(x, y)
     ax.step([x[i] for i in front], [y[i] for i in front], where="post", color="k", lw=1, ls="--", label="Pareto front")
     ax.axhline(FIRST_FAILURE_TOL, color="C3", lw=0.8, ls=":", label="5 % (first failure's tolerance)")
@@ -309,14 +321,13 @@ def plot(rows: list[NotchedRow], path: Path, scene_name: str, subtitle: str = ""
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_ylim(floor / 2, 2.0)
-    plain = FuncFormatter(lambda v, _: f"{v:g}")  # 3, 10, 40 s rather than 3 x 10^0
-    ax.xaxis.set_major_formatter(plain)
-    ax.xaxis.set_minor_formatter(plain)
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))  # 3, 10, 40 s rather than 3 x 10^0
+    ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:.0e}"[0] in "25" else ""))
     ax.set_xlabel("wall time (s), same machine, same invocation")
     ax.set_ylabel("largest error against the full DEM")
     ax.set_title(f"speed against accuracy for fracture: {scene_name}" + (f" ({subtitle})" if subtitle else "")
                  + f"\nfull DEM drawn at {floor:g}; no fracture = 1; hollow: misses the accuracy", fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(0.0, -0.09), borderaxespad=0.0)
     save(fig, Path(path), [])
     return Path(path)
