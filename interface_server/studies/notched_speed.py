@@ -286,6 +286,10 @@ def verdict(rows: list[NotchedRow]) -> str:
             + f"{est}; {goal}.")
 
 
+def _speed(s: float) -> str:
+    return f"{s:.2f}x faster" if s >= 1 else f"{1 / s:.2f}x slower"
+
+
 def _n(x) -> str:
     return "–" if x is None else f"{x}"
 
@@ -307,7 +311,7 @@ def plot(rows: list[NotchedRow], path: Path, scene_name: str, subtitle: str = ""
         ax.scatter([xi], [yi], s=55, zorder=3, marker="o" if r.model != "dem" else "s",
                    facecolors="none" if hollow else c, edgecolors=c, linewidths=1.5,
                    label=f"{k}: {r.label} ({xi:.1f} s, " + ("reference" if r.meets is None else
-                                                              f"{x[0] / xi:.2f}x faster, error {100 * r.error:.1f} %")
+                                                              f"{_speed(x[0] / xi)}, error {100 * r.error:.1f} %")
                          + (", misses the accuracy" if hollow else "") + ")")
         ax.annotate(str(k), (xi, yi), textcoords="offset points", xytext=(6, 6 if k % 2 else -12), fontsize=9)
         if r.model == "coupled" and r.errors:  # the two numbers alone: shows what the first bond's site adds
@@ -322,7 +326,7 @@ def plot(rows: list[NotchedRow], path: Path, scene_name: str, subtitle: str = ""
     ax.set_yscale("log")
     ax.set_ylim(floor / 2, 2.0)
     ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))  # 3, 10, 40 s rather than 3 x 10^0
-    ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:.0e}"[0] in "25" else ""))
+    ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:.0e}"[0] in "235" else ""))
     ax.set_xlabel("wall time (s), same machine, same invocation")
     ax.set_ylabel("largest error against the full DEM")
     ax.set_title(f"speed against accuracy for fracture: {scene_name}" + (f" ({subtitle})" if subtitle else "")
