@@ -37,11 +37,13 @@ from interface_server.studies.speed import _outcome, _summary, pareto_front
 log = logging.getLogger(__name__)
 
 BODY = "dem.packing=body"  # the same particles in every model: the runs differ by the coupling alone
-#: (half-length of the DEM region about the notch centre in m, extra overrides): the coupled runs. With the
+#: (half-length of the DEM region about the notch centre in m, extra overrides, the label's note): the coupled
+#: runs (docs/studies.md 10 has what they measured). With the
 #: scene's h_C = h_B = 5 mm the zones are L_B = 10 mm long (the loader's minimum, 2 h_C) and the notch
 #: (4 mm wide) must lie in the region's pure part: the half-length is at least 12 mm. The zones' clearance
 #: from the notch faces is (half-length - L_B - notch_width / 2): 8, 5, 3 mm for the first three; the last
-#: region is shorter with a finer continuum and mediator (h_C = h_B = 2.5 mm, L_B = 5 mm: 3 mm clear).
+#: region is shorter with a finer continuum and mediator (h_C = h_B = 2.5 mm, L_B = 5 mm: 3 mm clear). At
+#: R = 0.5 mm the crack runs ~3 mm past a notch face: 3 mm of clearance lets it reach a zone there.
 NOTCHED_SETTINGS = (
     (20e-3, [], ""),
     (17e-3, [], ""),
