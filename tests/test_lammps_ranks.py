@@ -136,6 +136,7 @@ SMALL = ["model=coupled", "geometry.diameter=20mm", "geometry.length=100mm", "de
          "dem.engine=lammps", "dem.ranks=2"]
 
 
+@pytest.mark.slow  # 20 s; the ranks' argv checks stay in the default run (bdcouple verify tls_router)
 @pytest.mark.integration
 def test_two_ranks_through_a_tls_router_with_passwords(tmp_path, certs):
     """The three processes started by hand, each a client of ``bdcouple router`` over mutual TLS with its own

@@ -160,6 +160,7 @@ def test_a_breaking_run_with_contacts_restores_every_bit_of_its_state(tmp_path):
 LAMMPS = ["--set", "dem.engine=lammps"]
 
 
+@pytest.mark.slow  # 26 s; the in-process resumes stay in the default run (bdcouple verify killed_and_resumed)
 @pytest.mark.integration
 def test_a_coupled_lammps_run_killed_and_resumed_equals_the_uninterrupted_run(tmp_path):
     """The small coupled beam of tests/test_checkpoint.py with the LAMMPS engine: SIGKILL of the dem once
