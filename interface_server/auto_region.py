@@ -33,6 +33,7 @@ import numpy as np
 from common.errors import SceneError
 from common.io.scene import Scene
 from common.numerics import auto_region as ar
+from common.numerics.weights import zones_of
 
 log = logging.getLogger(__name__)
 
@@ -189,7 +190,7 @@ class Choice:
         """``regions.dem_start = ... mm[, regions.dem_end = ... mm], zone(s) [...]`` of a coupled choice."""
         L_B, L = self.L_B, self.length()
         regs = self.dem_regions or [[self.dem_start, L if self.dem_end is None else self.dem_end]]
-        zones = [z for a, b in regs for z in ([(a, a + L_B)] if a > 0 else []) + ([(b - L_B, b)] if b < L else [])]
+        zones = [z.extent for z in zones_of(regs, L_B, L)]
         zs = (", zone " if len(zones) == 1 else ", zones ") + ", ".join(f"[{z0 * 1e3:.4g}, {z1 * 1e3:.4g}] mm"
                                                                         for z0, z1 in zones)
         if self.dem_regions:

@@ -46,6 +46,13 @@ def spectrum_ends(A) -> tuple[float, float]:
     return lmin, lmax
 
 
+def _block_condition(blocks) -> float:
+    """Cond of a block-diagonal matrix: its extreme eigenvalues are the blocks' extremes (inf if singular)."""
+    ends = [spectrum_ends(A) for A in blocks]
+    lmin, lmax = min(e[0] for e in ends), max(e[1] for e in ends)
+    return float("inf") if not lmax > 0 or lmin <= 1e-14 * lmax else lmax / lmin
+
+
 class ZonedCoupler:
     """One coupler per zone behind the interface of a single one.
 
@@ -73,18 +80,13 @@ class ZonedCoupler:
         self.volumes = np.concatenate([c.volumes for c in self.couplers])
         # the fraction of the zones' volume the particle hulls leave uncovered (zones of one width L_B: the mean)
         self.volume_lost = float(np.mean([getattr(c, "volume_lost", 0.0) for c in self.couplers]))
-        ends = [spectrum_ends(getattr(c, "_A_solve", c.A)) for c in self.couplers]  # 3D: A = kron(A_s, I_3)
-        lmin, lmax = min(e[0] for e in ends), max(e[1] for e in ends)
-        # the whole A is block diagonal: its extreme eigenvalues are the blocks' extremes
-        self.cond_A = float("inf") if not lmax > 0 or lmin <= 1e-14 * lmax else lmax / lmin
+        self.cond_A = _block_condition([getattr(c, "_A_solve", c.A) for c in self.couplers])  # 3D: kron(A_s, I_3)
         self.cond_zones = [float(c.cond_A) for c in self.couplers]
 
     def condition(self, l: float) -> float:
         """Cond(A) of the whole system for junction length ``l`` (m), 3D couplers: the blocks' extreme
         eigenvalues' ratio (:meth:`interface_server.coupling3d.Coupler3D.condition` for one zone)."""
-        ends = [spectrum_ends(c._A(l, c.block_diagonal)) for c in self.couplers]
-        lmin, lmax = min(e[0] for e in ends), max(e[1] for e in ends)
-        return float("inf") if not lmax > 0 or lmin <= 1e-14 * lmax else lmax / lmin
+        return _block_condition([c._A(l, c.block_diagonal) for c in self.couplers])
 
     def _stacked(self, name: str, role: str) -> sp.csr_matrix:
         """The zones' operators stacked over all the side's dofs: rows zone after zone, columns the side's."""

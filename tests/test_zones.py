@@ -97,7 +97,8 @@ def _side(x, rng):
 
 def test_zoned_coupler_is_the_block_diagonal_solve():
     """Two zones solved block by block equal the whole system solved at once: the zones share no dof, so the
-    assembled A is block diagonal and its solution the blocks' (1e-12: two LU solves' round-off)."""
+    assembled A is block diagonal and its solution the blocks' (rtol 1e-9: a sparse LU per block against one
+    dense solve, A's condition ~1e2 times the round-off of the products)."""
     rng = np.random.default_rng(7)
     zones = (Zone(0.04, 0.044, 1), Zone(0.116, 0.12, -1))
     xc = np.concatenate([np.arange(0.0396, 0.0445, 4e-4), np.arange(0.1156, 0.1205, 4e-4)])
@@ -134,7 +135,7 @@ def test_zoned_coupler_is_the_block_diagonal_solve():
     assert res["residual"] < 1e-10 * np.abs(v_c).max()  # both constraints met after the correction
     # the condition number of the whole A is its blocks' extreme eigenvalues' ratio
     ev = np.linalg.eigvalsh(A.toarray())
-    assert zc.cond_A == pytest.approx(ev[-1] / ev[0], rel=1e-6)
+    assert zc.cond_A == pytest.approx(ev[-1] / ev[0], rel=1e-6)  # two eigensolvers' round-off on cond ~1e2
 
 
 def test_protocol_version_3_carries_the_zones():

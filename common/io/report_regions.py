@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.numerics.weights import zones_of
+
 log = logging.getLogger(__name__)
 
 RECORD_NAME = "auto_region.json"
@@ -112,7 +114,7 @@ def plot_regions(run_dir, out_dir, out: list, title: str = "", run: dict | None 
     if rec.get("dem_start") is not None:
         L_B, L = rec["L_B"], float(rec["layers_x"][-1]) if rec.get("layers_x") else math.inf
         regs = rec.get("dem_regions") or [[rec["dem_start"], L if rec.get("dem_end") is None else rec["dem_end"]]]
-        zones = [z for a, b in regs for z in ([(a, a + L_B)] if a > 0 else []) + ([(b - L_B, b)] if b < L else [])]
+        zones = [z.extent for z in zones_of(regs, L_B, L)]
         for k, (b0, b1) in enumerate(zones):
             ax.axvspan(b0 * 1e3, b1 * 1e3, color="C2", alpha=0.3, lw=0, label="bridging zone" if k == 0 else None)
     bx = _broken_x(run)

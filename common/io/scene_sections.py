@@ -357,16 +357,9 @@ class Scene:
         region's start inside the body (DEM beyond it), one at each end inside the body (DEM before it).
         For a reference run (``dem``, ``cnem``): where the coupled scene's are (its check points and packet
         are placed by them)."""
-        from common.numerics.weights import Zone
+        from common.numerics.weights import zones_of
 
-        L_B, L = self.coupling.L_B, self.geometry.length
-        out = []
-        for a, b in self.dem_regions:
-            if a > 0:
-                out.append(Zone(a, a + L_B, 1))
-            if b < L:
-                out.append(Zone(b - L_B, b, -1))
-        return tuple(out)
+        return zones_of(self.dem_regions, self.coupling.L_B, self.geometry.length)
 
     @property
     def bridge(self) -> tuple[float, float]:

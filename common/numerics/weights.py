@@ -93,6 +93,18 @@ class Zone:
         return (self.b0, self.b1)
 
 
+def zones_of(dem_regions, L_B: float, length: float) -> tuple:
+    """The bridging zones of DEM regions [a, b] (m) in a body [0, length]: one at each region's start inside
+    the body (DEM beyond it) and one at each end inside it (DEM before it), each L_B wide, in order."""
+    out = []
+    for a, b in dem_regions:
+        if a > 0:
+            out.append(Zone(a, a + L_B, 1))
+        if b < length:
+            out.append(Zone(b - L_B, b, -1))
+    return tuple(out)
+
+
 def nearest_zone(x: np.ndarray, zones) -> np.ndarray:
     """Index of the zone nearest to each x (m), int (len(x),): the one whose law a position follows."""
     x = np.asarray(x, dtype=float)
